@@ -1,0 +1,447 @@
+"""The batched, differentiable extended Kalman filter.
+
+Functional core: :func:`predict` and :func:`update` are pure functions of tensors.
+:class:`ExtendedKalmanFilter` holds the models and the noise modules (never the belief
+of a run) and unrolls predict/update over a batch of sequences ``(B, T)``.
+
+Time convention: the initial belief (``initial_mean``, ``initial_cov``) is at step −1;
+for t = 0..T−1 the filter predicts with ``controls[:, t]`` and then updates with the
+measurements at t.
+
+The update is the *square-root information form*. With P = L_P L_Pᵀ, R = L_R L_Rᵀ and the
+K measurement blocks of one sensor whitened as G_i = L_R⁻¹ H_i L_P, ỹ_i = L_R⁻¹ y_i:
+
+    A   = I + Σ_i m_i G_iᵀ G_i = C Cᵀ            (d × d, A ⪰ I: well conditioned)
+    P⁺  = L_P A⁻¹ L_Pᵀ = W Wᵀ,  W = L_P C⁻ᵀ       (symmetric PSD by construction)
+    δ   = P⁺ Σ_i m_i H_iᵀ R⁻¹ y_i = L_P C⁻ᵀ c,  c = C⁻¹ Σ_i m_i G_iᵀ ỹ_i
+    x⁺  = x ⊕ δ
+
+This is the exact joint update with S = H P Hᵀ + blockdiag(R) (K·m × K·m) but factors
+only d × d and m × m matrices. Its log-likelihood is exact too (matrix determinant
+lemma and Woodbury):
+
+    log det S = Σ_i m_i log det R + log det A,     yᵀ S⁻¹ y = Σ_i m_i ‖ỹ_i‖² − ‖c‖²
+    log p(y)  = −½ (yᵀ S⁻¹ y + log det S + M log 2π),  M = m · Σ_i m_i.
+
+Masked measurements (missing, NaN, out of view, behind the camera) enter with m_i = 0;
+shapes stay fixed and nothing becomes NaN. Residuals go through the measurement
+space's ``local`` (angles wrap).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
+from torchekf.noise import Covariance
+
+__all__ = [
+    "UpdateResult",
+    "FilterResult",
+    "predict",
+    "update",
+    "ExtendedKalmanFilter",
+    "symmetrize",
+]
+
+
+def symmetrize(mat: Tensor) -> Tensor:
+    """(A + Aᵀ)/2 over the last two dimensions. Args: mat ``(*B, d, d)``."""
+    return 0.5 * (mat + mat.mT)
+
+
+def _cholesky(mat: Tensor, name: str) -> Tensor:
+    """Cholesky factor; on failure retry with a jitter of 1e-12·trace/d (float64) or
+    1e-6·trace/d (lower precision), which only matters once P has lost definiteness."""
+    chol, info = torch.linalg.cholesky_ex(mat)
+    if bool((info != 0).any()):
+        eps = 1e-12 if mat.dtype == torch.float64 else 1e-6
+        d = mat.shape[-1]
+        scale = mat.diagonal(dim1=-2, dim2=-1).abs().sum(-1).clamp_min(1e-30) / d
+        eye = torch.eye(d, dtype=mat.dtype, device=mat.device)
+        chol, info = torch.linalg.cholesky_ex(mat + eps * scale[..., None, None] * eye)
+        if bool((info != 0).any()):
+            raise torch.linalg.LinAlgError(f"{name} is not positive definite")
+    return chol
+
+
+def predict(
+    mean: Tensor,
+    cov: Tensor,
+    motion: MotionModel,
+    process_cov: Tensor,
+    control: Tensor,
+    dt: float,
+) -> tuple[Tensor, Tensor]:
+    """EKF prediction: x⁻ = f(x, u),  P⁻ = F P Fᵀ + Q.
+
+    Args:
+        mean: ``(B, n)``.
+        cov: ``(B, d, d)``.
+        motion: the motion model.
+        process_cov: Q in the tangent space at x⁻, ``(d, d)`` or ``(B, d, d)``.
+        control: ``(B, du)``.
+        dt: step length τ > 0.
+
+    Returns:
+        ``(mean (B, n), cov (B, d, d))``.
+    """
+    nxt, jac = motion.jacobian(mean, control, dt)
+    return nxt, symmetrize(jac @ cov @ jac.mT + process_cov)
+
+
+@dataclass
+class UpdateResult:
+    """Outputs of one :func:`update` of one sensor.
+
+    Attributes:
+        mean: x⁺ ``(B, n)``.
+        cov: P⁺ ``(B, d, d)``.
+        log_likelihood: log p(y) of the used measurements ``(B,)`` (0 where none).
+        nis: normalised innovation squared yᵀS⁻¹y ``(B,)``.
+        count: number of measurement *scalars* used ``(B,)`` (the expected NIS).
+        innovation: y_i = local(h(x⁻), z_i) ``(B, K, m)``; 0 where masked.
+        innovation_cov: per-block S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)`` or None.
+        used: the mask that was applied ``(B, K)``.
+    """
+
+    mean: Tensor
+    cov: Tensor
+    log_likelihood: Tensor
+    nis: Tensor
+    count: Tensor
+    innovation: Tensor
+    innovation_cov: Tensor | None
+    used: Tensor
+
+
+def update(
+    mean: Tensor,
+    cov: Tensor,
+    model: ObservationModel,
+    noise_chol: Tensor,
+    measurement: Tensor,
+    mask: Tensor | None = None,
+    *,
+    return_innovation_cov: bool = True,
+    compact: bool = True,
+) -> UpdateResult:
+    """Joint EKF update with K independent measurement blocks (square-root information form).
+
+    See the module docstring for the equations.
+
+    Args:
+        mean: x⁻ ``(B, n)``.
+        cov: P⁻ ``(B, d, d)``.
+        model: the observation model (K blocks of size m).
+        noise_chol: L_R, lower Cholesky factor of the per-block R, ``(m, m)``.
+        measurement: z ``(B, K, m)``; non-finite entries count as missing.
+        mask: bool ``(B, K)``, true where a measurement is present; None = all present.
+        return_innovation_cov: also return the per-block S_i (costs a little).
+        compact: evaluate the model only at the measured blocks (exact: unmeasured
+            blocks contribute nothing); False evaluates all K.
+
+    Returns:
+        :class:`UpdateResult`.
+    """
+    present = torch.isfinite(measurement).all(-1)
+    if mask is not None:
+        present = present & mask
+    num_blocks = present.shape[-1]
+    index = None
+    if compact and num_blocks > 1:
+        # Only the measured landmarks of this step enter: K' = the most any sample has.
+        kept = int(present.sum(-1).max())
+        if kept == 0:
+            return _no_update(mean, cov, measurement, return_innovation_cov)
+        if kept < num_blocks:
+            index = torch.argsort(present.to(torch.int8), dim=-1, descending=True, stable=True)
+            index = index[:, :kept]
+            present = torch.gather(present, 1, index)
+            measurement = gather_blocks(measurement, index)
+    pred, jac = model.jacobian(mean, index)
+    used = model.valid(mean, index) & present
+    weight = used.to(mean.dtype)
+    # Substitute the prediction where unused so that y = 0 there and no NaN reaches
+    # values or gradients through torch.where's other branch.
+    z = torch.where(used[..., None], measurement, pred.detach())
+    innov = model.measurement_space.local(pred, z) * weight[..., None]
+    m = innov.shape[-1]
+    d = cov.shape[-1]
+
+    chol_p = _cholesky(cov, "the predicted covariance P")
+    # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
+    eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
+    inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
+    white_y = torch.einsum("ij,bkj->bki", inv_chol_r, innov)
+    white_h = torch.einsum("ij,bkjd->bkid", inv_chol_r, jac) * weight[..., None, None]
+    g = white_h.reshape(mean.shape[0], -1, d) @ chol_p
+    eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
+    info = symmetrize(eye + g.mT @ g)
+    chol_a = _cholesky(info, "I + GᵀG")
+    b = (g.mT @ white_y.reshape(mean.shape[0], -1, 1))[..., 0]
+    c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
+    w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
+    delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
+    new_cov = w_t.mT @ w_t
+    new_mean = model.state_space.retract(mean, delta)
+
+    blocks = weight.sum(-1)
+    nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    logdet_s = blocks * logdet_r + 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    count = blocks * m
+    log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
+
+    innov_cov = None
+    if return_innovation_cov:
+        hp = jac @ chol_p[:, None]
+        innov_cov = symmetrize(hp @ hp.mT + noise_chol @ noise_chol.mT)
+    if index is not None:
+        innov = _scatter_blocks(innov, index, num_blocks)
+        used = _scatter_blocks(used, index, num_blocks)
+        if innov_cov is not None:
+            innov_cov = _scatter_blocks(innov_cov, index, num_blocks)
+    return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used)
+
+
+def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
+    """Inverse of gather_blocks into zeros: out[b, index[b, j]] = blocks[b, j]."""
+    extra = blocks.shape[2:]
+    out = blocks.new_zeros((blocks.shape[0], num_blocks) + extra)
+    idx = index.reshape(index.shape + (1,) * len(extra)).expand(*index.shape, *extra)
+    return out.scatter(1, idx, blocks)
+
+
+def _no_update(mean: Tensor, cov: Tensor, measurement: Tensor, with_cov: bool) -> UpdateResult:
+    batch, k, m = measurement.shape
+    zeros = mean.new_zeros(batch)
+    innov = mean.new_zeros(batch, k, m)
+    innov_cov = mean.new_zeros(batch, k, m, m) if with_cov else None
+    used = torch.zeros(batch, k, dtype=torch.bool, device=mean.device)
+    return UpdateResult(mean, cov, zeros, zeros, zeros, innov, innov_cov, used)
+
+
+@dataclass
+class FilterResult:
+    """Outputs of :meth:`ExtendedKalmanFilter.forward` over ``(B, T)``.
+
+    Attributes:
+        mean: filtered means ``(B, T, n)``.
+        cov: filtered covariances ``(B, T, d, d)``.
+        log_likelihood: per-step log p(y_t | y_<t), all sensors ``(B, T)``.
+        nis: per-step normalised innovation squared, all sensors ``(B, T)``.
+        count: per-step number of measurement scalars used ``(B, T)``.
+        innovations: per sensor ``(B, T, K, m)`` (0 where unused).
+        innovation_covs: per sensor per-block S ``(B, T, K, m, m)`` (if requested).
+        masks: per sensor, where a measurement was used ``(B, T, K)``.
+    """
+
+    mean: Tensor
+    cov: Tensor
+    log_likelihood: Tensor
+    nis: Tensor
+    count: Tensor
+    innovations: dict[str, Tensor] = field(default_factory=dict)
+    innovation_covs: dict[str, Tensor] = field(default_factory=dict)
+    masks: dict[str, Tensor] = field(default_factory=dict)
+
+
+def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    ok = t.ndim == len(expected) and all(e is None or s == e for s, e in zip(t.shape, expected))
+    if not ok:
+        shown = tuple("*" if e is None else e for e in expected)
+        raise ValueError(f"{name} must have shape {shown} ({what}), got {tuple(t.shape)}")
+
+
+def check_dt(dt) -> float:
+    """Validate a step length: a finite number > 0. Returns it as a float."""
+    if isinstance(dt, Tensor):
+        if dt.numel() != 1:
+            raise ValueError(f"dt must be a scalar, got a tensor of shape {tuple(dt.shape)}")
+        dt = dt.item()
+    try:
+        value = float(dt)
+    except (TypeError, ValueError):
+        raise TypeError(f"dt must be a number, got {dt!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"dt must be a finite number > 0 (seconds), got {value}")
+    return value
+
+
+class ExtendedKalmanFilter(nn.Module):
+    """An EKF over a motion model and named sensors, each with its own noise module.
+
+    Args:
+        motion: the motion model.
+        process_noise: Q, a :class:`~torchekf.noise.Covariance` of the tangent dimension.
+        sensors: name → observation model.
+        measurement_noise: name → per-block R (same names as ``sensors``).
+    """
+
+    def __init__(
+        self,
+        motion: MotionModel,
+        process_noise: Covariance,
+        sensors: Mapping[str, ObservationModel],
+        measurement_noise: Mapping[str, Covariance],
+    ) -> None:
+        super().__init__()
+        d = motion.state_space.tangent_dim
+        if process_noise.dim != d:
+            raise ValueError(
+                f"process_noise has dimension {process_noise.dim}, the state's tangent "
+                f"dimension is {d}"
+            )
+        if set(sensors) != set(measurement_noise):
+            raise ValueError(
+                f"sensors {sorted(sensors)} and measurement_noise {sorted(measurement_noise)} "
+                "must have the same names"
+            )
+        for name, model in sensors.items():
+            if model.state_space.tangent_dim != d or model.state_space.dim != (
+                motion.state_space.dim
+            ):
+                raise ValueError(
+                    f"sensor {name!r} reads a state of dimension {model.state_space.dim}, "
+                    f"the motion model's state has dimension {motion.state_space.dim}"
+                )
+            if measurement_noise[name].dim != model.measurement_dim:
+                raise ValueError(
+                    f"measurement_noise[{name!r}] has dimension {measurement_noise[name].dim}, "
+                    f"sensor {name!r} measures {model.measurement_dim} values per block"
+                )
+        self.motion = motion
+        self.process_noise = process_noise
+        self.sensors = nn.ModuleDict(dict(sensors))
+        self.measurement_noise = nn.ModuleDict(dict(measurement_noise))
+
+    @property
+    def state_dim(self) -> int:
+        """n, the size of a state vector."""
+        return self.motion.state_space.dim
+
+    @property
+    def tangent_dim(self) -> int:
+        """d, the size of a covariance."""
+        return self.motion.state_space.tangent_dim
+
+    def validate_inputs(
+        self,
+        controls: Tensor,
+        measurements: Mapping[str, Tensor],
+        initial_mean: Tensor,
+        initial_cov: Tensor,
+        masks: Mapping[str, Tensor] | None,
+    ) -> None:
+        """Raise a clear error on inputs of the wrong shapes (see :meth:`forward`)."""
+        n, d, du = self.state_dim, self.tangent_dim, self.motion.control_dim
+        _check_shape("controls", controls, (None, None, du), "B sequences, T steps, du")
+        batch, steps = controls.shape[:2]
+        _check_shape("initial_mean", initial_mean, (batch, n), "B, n")
+        _check_shape("initial_cov", initial_cov, (batch, d, d), "B, d, d")
+        if not torch.isfinite(initial_cov).all() or not torch.isfinite(initial_mean).all():
+            raise ValueError("initial_mean and initial_cov must be finite")
+        if torch.linalg.cholesky_ex(initial_cov).info.any():
+            raise ValueError("initial_cov must be symmetric positive definite for every sequence")
+        unknown = set(measurements) - set(self.sensors)
+        if unknown:
+            raise ValueError(
+                f"measurements has unknown sensor(s) {sorted(unknown)}; "
+                f"the filter's sensors are {sorted(self.sensors)}"
+            )
+        for name, z in measurements.items():
+            model = self.sensors[name]
+            k, m = model.num_landmarks, model.measurement_dim
+            _check_shape(f"measurements[{name!r}]", z, (batch, steps, k, m), "B, T, K, m")
+            if masks is not None and name in masks:
+                _check_shape(f"masks[{name!r}]", masks[name], (batch, steps, k), "B, T, K")
+                if masks[name].dtype != torch.bool:
+                    raise TypeError(f"masks[{name!r}] must be a bool tensor")
+        if masks is not None:
+            extra = set(masks) - set(measurements)
+            if extra:
+                raise ValueError(f"masks given for sensors without measurements: {sorted(extra)}")
+
+    def forward(
+        self,
+        controls: Tensor,
+        measurements: Mapping[str, Tensor],
+        initial_mean: Tensor,
+        initial_cov: Tensor,
+        dt: float,
+        masks: Mapping[str, Tensor] | None = None,
+        *,
+        return_innovations: bool = True,
+    ) -> FilterResult:
+        """Run the filter over a batch of sequences.
+
+        Args:
+            controls: u ``(B, T, du)``.
+            measurements: sensor name → z ``(B, T, K, m)``; sensors may be omitted.
+                Non-finite entries count as missing.
+            initial_mean: belief mean at step −1, ``(B, n)``.
+            initial_cov: belief covariance at step −1, ``(B, d, d)``.
+            dt: step length τ > 0 in seconds.
+            masks: sensor name → bool ``(B, T, K)``, true where measured (default: all).
+            return_innovations: also keep innovations and per-block S per step.
+
+        Returns:
+            :class:`FilterResult`.
+        """
+        dt = check_dt(dt)
+        self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
+        masks = masks or {}
+        process_cov = self.process_noise.matrix()
+        chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
+        mean, cov = initial_mean, initial_cov
+        means, covs, lls, niss, counts = [], [], [], [], []
+        innovations: dict[str, list[Tensor]] = {name: [] for name in measurements}
+        innov_covs: dict[str, list[Tensor]] = {name: [] for name in measurements}
+        used: dict[str, list[Tensor]] = {name: [] for name in measurements}
+        batch = controls.shape[0]
+        for t in range(controls.shape[1]):
+            mean, cov = predict(mean, cov, self.motion, process_cov, controls[:, t], dt)
+            ll = controls.new_zeros(batch)
+            nis = controls.new_zeros(batch)
+            count = controls.new_zeros(batch)
+            for name, z in measurements.items():
+                mask = masks[name][:, t] if name in masks else None
+                res = update(
+                    mean,
+                    cov,
+                    self.sensors[name],
+                    chols[name],
+                    z[:, t],
+                    mask,
+                    return_innovation_cov=return_innovations,
+                )
+                mean, cov = res.mean, res.cov
+                ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
+                used[name].append(res.used)
+                if return_innovations:
+                    innovations[name].append(res.innovation)
+                    innov_covs[name].append(res.innovation_cov)
+            means.append(mean)
+            covs.append(cov)
+            lls.append(ll)
+            niss.append(nis)
+            counts.append(count)
+        stack = {name: torch.stack(v, 1) for name, v in innovations.items() if v}
+        return FilterResult(
+            mean=torch.stack(means, 1),
+            cov=torch.stack(covs, 1),
+            log_likelihood=torch.stack(lls, 1),
+            nis=torch.stack(niss, 1),
+            count=torch.stack(counts, 1),
+            innovations=stack,
+            innovation_covs={n: torch.stack(v, 1) for n, v in innov_covs.items() if v},
+            masks={name: torch.stack(v, 1) for name, v in used.items()},
+        )

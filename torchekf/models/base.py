@@ -1,0 +1,255 @@
+"""Base classes of motion and observation models.
+
+A model is an ``nn.Module`` whose ``forward`` is batched over leading dimensions.
+Jacobians are taken in the tangent space of the state, *per sample*:
+
+* motion:      F = ∂ local(f(x, u), f(x ⊕ δ, u)) / ∂δ  at δ = 0,  shape ``(*B, d, d)``
+* observation: H = ∂ local_z(h(x), h(x ⊕ δ)) / ∂δ      at δ = 0,  shape ``(*B, K, m, d)``
+
+Built-in models override :meth:`MotionModel.jacobian` / :meth:`ObservationModel.jacobian`
+with analytic expressions; a user model may implement ``forward`` only and gets the
+generic path, ``torch.func.vmap(torch.func.jacfwd(...))`` over a single-sample function
+(never a Jacobian across the batch). Both keep the Jacobian in the autograd graph, so
+gradients of a loss reach every parameter through F and H.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+from torch.func import jacfwd, vmap
+
+from torchekf.manifolds import Manifold, VectorSpace
+
+__all__ = [
+    "MotionModel",
+    "ObservationModel",
+    "FunctionMotionModel",
+    "FunctionObservationModel",
+    "gather_blocks",
+]
+
+
+def gather_blocks(blocks: Tensor, index: Tensor) -> Tensor:
+    """Select blocks per sample: out[b, j] = blocks[b, index[b, j]].
+
+    Args:
+        blocks: ``(B, K, *E)``.
+        index: ``(B, K')`` long.
+
+    Returns:
+        ``(B, K', *E)``.
+    """
+    extra = blocks.shape[2:]
+    idx = index.reshape(index.shape + (1,) * len(extra)).expand(*index.shape, *extra)
+    return torch.gather(blocks, 1, idx)
+
+
+def _flatten_batch(t: Tensor, event_dims: int) -> tuple[Tensor, torch.Size]:
+    batch = t.shape[: t.ndim - event_dims]
+    return t.reshape((-1,) + tuple(t.shape[t.ndim - event_dims :])), batch
+
+
+class MotionModel(nn.Module):
+    """x_{t+1} = f(x_t, u_t, τ) on a state space.
+
+    Subclasses set ``state_space`` and ``control_dim`` and implement :meth:`forward`.
+
+    Attributes:
+        state_space: the :class:`~torchekf.manifolds.Manifold` of the state.
+        control_dim: size du of a control vector.
+    """
+
+    state_space: Manifold
+    control_dim: int
+
+    def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
+        """Propagate the state one step.
+
+        Args:
+            state: x_t, shape ``(*B, n)``.
+            control: u_t, shape ``(*B, du)``.
+            dt: step length τ > 0 in seconds.
+
+        Returns:
+            x_{t+1}, shape ``(*B, n)``.
+        """
+        raise NotImplementedError
+
+    def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+        """The next state and the tangent-space Jacobian F = ∂x_{t+1}/∂x_t.
+
+        Args:
+            state: ``(*B, n)``. control: ``(*B, du)``. dt: step length.
+
+        Returns:
+            ``(x_next (*B, n), F (*B, d, d))`` with d the tangent dimension.
+        """
+        space = self.state_space
+        x, batch = _flatten_batch(state, 1)
+        u, _ = _flatten_batch(control.expand(*batch, control.shape[-1]), 1)
+
+        def single(x1: Tensor, u1: Tensor) -> tuple[Tensor, Tensor]:
+            y0 = self.forward(x1, u1, dt)
+
+            def moved(delta: Tensor) -> Tensor:
+                return space.local(y0, self.forward(space.retract(x1, delta), u1, dt))
+
+            zero = x1.new_zeros(space.tangent_dim)
+            return jacfwd(moved)(zero), y0
+
+        jac, nxt = vmap(single)(x, u)
+        return nxt.reshape(*batch, -1), jac.reshape(*batch, *jac.shape[-2:])
+
+
+class ObservationModel(nn.Module):
+    """z = h(x): K measurements of size m per state (K landmarks, or K = 1).
+
+    Subclasses set ``state_space``, ``measurement_space``, ``num_landmarks`` and
+    implement :meth:`forward`; they may override :meth:`valid` (where a prediction is
+    usable, e.g. the landmark is in front of the camera) and :meth:`visible` (where the
+    simulator produces a measurement). ``forward`` must stay finite where ``valid`` is
+    false (the filter masks those entries).
+    """
+
+    state_space: Manifold
+    measurement_space: Manifold
+    num_landmarks: int = 1
+
+    @property
+    def measurement_dim(self) -> int:
+        """Size m of one measurement."""
+        return self.measurement_space.dim
+
+    def forward(self, state: Tensor) -> Tensor:
+        """Predict the measurements.
+
+        Args:
+            state: ``(*B, n)``.
+
+        Returns:
+            ``(*B, K, m)``.
+        """
+        raise NotImplementedError
+
+    def jacobian(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Predicted measurements and H = ∂z/∂x in the state's tangent space.
+
+        Args:
+            state: ``(B, n)`` (or ``(*B, n)`` without ``index``).
+            index: optional block indices ``(B, K')``: return only those blocks. The
+                filter passes the measured landmarks of a step; models with many
+                landmarks override this to compute only what is asked for.
+
+        Returns:
+            ``(z (*B, K, m), H (*B, K, m, d))``, or K' blocks with ``index``.
+        """
+        z, jac = self._autodiff_jacobian(state)
+        if index is None:
+            return z, jac
+        return gather_blocks(z, index), gather_blocks(jac, index)
+
+    def _autodiff_jacobian(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        space, zspace = self.state_space, self.measurement_space
+        x, batch = _flatten_batch(state, 1)
+
+        def single(x1: Tensor) -> tuple[Tensor, Tensor]:
+            z0 = self.forward(x1)
+
+            def moved(delta: Tensor) -> Tensor:
+                return zspace.local(z0, self.forward(space.retract(x1, delta)))
+
+            zero = x1.new_zeros(space.tangent_dim)
+            return jacfwd(moved)(zero), z0
+
+        jac, z = vmap(single)(x)
+        return z.reshape(*batch, *z.shape[-2:]), jac.reshape(*batch, *jac.shape[-3:])
+
+    def valid(self, state: Tensor, index: Tensor | None = None) -> Tensor:
+        """Where the prediction at ``state`` may be used in an update.
+
+        Args:
+            state: ``(*B, n)``.
+            index: optional block indices ``(B, K')`` as in :meth:`jacobian`.
+
+        Returns:
+            bool ``(*B, K)`` (or ``(B, K')``); all true by default.
+        """
+        count = self.num_landmarks if index is None else index.shape[-1]
+        return torch.ones(state.shape[:-1] + (count,), dtype=torch.bool, device=state.device)
+
+    def visible(self, state: Tensor) -> Tensor:
+        """Where a real sensor at the true ``state`` returns a measurement (simulation).
+
+        Args:
+            state: ``(*B, n)``.
+
+        Returns:
+            bool ``(*B, K)``; defaults to :meth:`valid`.
+        """
+        return self.valid(state)
+
+
+class FunctionMotionModel(MotionModel):
+    """Wrap a plain function ``f(state, control, dt) -> next_state`` as a motion model.
+
+    The Jacobian comes from the generic per-sample ``torch.func`` path; ``f`` is written
+    for a single sample ``(n,)`` and vmapped over batches.
+
+    Args:
+        fn: the transition function.
+        state_dim: n. control_dim: du.
+        state_space: optional manifold (default: ℝⁿ).
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[Tensor, Tensor, float], Tensor],
+        state_dim: int,
+        control_dim: int,
+        state_space: Manifold | None = None,
+    ) -> None:
+        super().__init__()
+        self.fn = fn
+        self.state_space = state_space or VectorSpace(state_dim)
+        self.control_dim = int(control_dim)
+
+    def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
+        if state.ndim == 1:
+            return self.fn(state, control, dt)
+        x, batch = _flatten_batch(state, 1)
+        u, _ = _flatten_batch(control.expand(*batch, control.shape[-1]), 1)
+        return vmap(lambda a, b: self.fn(a, b, dt))(x, u).reshape(*batch, -1)
+
+
+class FunctionObservationModel(ObservationModel):
+    """Wrap a plain function ``h(state) -> (K, m)`` as an observation model.
+
+    Args:
+        fn: the measurement function on a single sample ``(n,) -> (K, m)``.
+        state_space: the state manifold.
+        measurement_space: the measurement manifold (size m).
+        num_landmarks: K.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[Tensor], Tensor],
+        state_space: Manifold,
+        measurement_space: Manifold,
+        num_landmarks: int = 1,
+    ) -> None:
+        super().__init__()
+        self.fn = fn
+        self.state_space = state_space
+        self.measurement_space = measurement_space
+        self.num_landmarks = int(num_landmarks)
+
+    def forward(self, state: Tensor) -> Tensor:
+        if state.ndim == 1:
+            return self.fn(state)
+        x, batch = _flatten_batch(state, 1)
+        z = vmap(self.fn)(x)
+        return z.reshape(*batch, *z.shape[-2:])

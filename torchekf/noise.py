@@ -1,0 +1,200 @@
+"""Covariance modules, positive definite by construction.
+
+Two parameterisations, both returning a lower Cholesky factor ``L`` with Σ = L Lᵀ:
+
+* :class:`DiagonalCovariance` — Σ = diag(σ)², σ = σ_min + exp(s) with s the learnable
+  "log-std" (the floor σ_min keeps Σ away from singular).
+* :class:`FullCovariance` — L lower triangular with diagonal ℓ_min + exp(s_i) and free
+  off-diagonal entries.
+
+Learned values are reported as standard deviations (what people tune) and as full
+matrices (what deployed filters read).
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["Covariance", "DiagonalCovariance", "FullCovariance", "covariance_from_spec"]
+
+
+def _as_float_tensor(value, name: str) -> Tensor:
+    t = torch.as_tensor(value)
+    if not torch.is_floating_point(t):
+        t = t.to(torch.get_default_dtype())
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite, got {t.tolist()}")
+    return t
+
+
+class Covariance(nn.Module):
+    """Base class of covariance modules of a fixed dimension ``dim``."""
+
+    dim: int
+    learnable: bool
+
+    @abstractmethod
+    def cholesky(self) -> Tensor:
+        """Lower Cholesky factor L of Σ = L Lᵀ. Returns ``(dim, dim)``."""
+
+    def matrix(self) -> Tensor:
+        """The covariance Σ = L Lᵀ. Returns ``(dim, dim)``."""
+        chol = self.cholesky()
+        return chol @ chol.mT
+
+    def std(self) -> Tensor:
+        """Marginal standard deviations sqrt(diag Σ). Returns ``(dim,)``."""
+        return torch.linalg.vector_norm(self.cholesky(), dim=-1)
+
+    def forward(self) -> Tensor:
+        return self.matrix()
+
+    @abstractmethod
+    def spec(self) -> dict:
+        """A plain-data description that rebuilds this module (learned values included)."""
+
+
+class DiagonalCovariance(Covariance):
+    """Diagonal covariance Σ = diag(σ)² with σ = σ_min + exp(s).
+
+    Args:
+        std: initial standard deviations σ, shape ``(dim,)``, all > ``min_std``.
+        learnable: whether s is an ``nn.Parameter`` (else a buffer).
+        min_std: the floor σ_min ≥ 0.
+    """
+
+    def __init__(self, std, *, learnable: bool = True, min_std: float = 1e-9) -> None:
+        super().__init__()
+        std = _as_float_tensor(std, "std")
+        if std.ndim != 1 or std.numel() == 0:
+            raise ValueError(f"std must have shape (dim,), got shape {tuple(std.shape)}")
+        if min_std < 0:
+            raise ValueError(f"min_std must be >= 0, got {min_std}")
+        if (std <= min_std).any():
+            raise ValueError(
+                f"std must be > min_std={min_std} in every entry (a covariance must be "
+                f"positive definite), got {std.tolist()}"
+            )
+        self.dim = std.numel()
+        self.learnable = bool(learnable)
+        self.min_std = float(min_std)
+        log_std = torch.log(std - self.min_std)
+        if self.learnable:
+            self.log_std = nn.Parameter(log_std)
+        else:
+            self.register_buffer("log_std", log_std)
+
+    def std(self) -> Tensor:
+        return self.min_std + torch.exp(self.log_std)
+
+    def cholesky(self) -> Tensor:
+        return torch.diag_embed(self.std())
+
+    def spec(self) -> dict:
+        return {
+            "type": "diagonal",
+            "std": self.std().detach().cpu().tolist(),
+            "learnable": self.learnable,
+            "min_std": self.min_std,
+        }
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}, learnable={self.learnable}"
+
+
+class FullCovariance(Covariance):
+    """Full covariance Σ = L Lᵀ, L lower triangular with diagonal ℓ_min + exp(s).
+
+    Args:
+        matrix: initial covariance, shape ``(dim, dim)``, symmetric positive definite.
+        learnable: whether the factor's entries are parameters.
+        min_diag: the floor ℓ_min ≥ 0 on the diagonal of L.
+    """
+
+    def __init__(self, matrix, *, learnable: bool = True, min_diag: float = 1e-9) -> None:
+        super().__init__()
+        matrix = _as_float_tensor(matrix, "matrix")
+        if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.shape[0] == 0:
+            raise ValueError(f"matrix must have shape (dim, dim), got {tuple(matrix.shape)}")
+        scale = matrix.abs().max().clamp_min(1e-300)
+        if not torch.allclose(matrix, matrix.mT, rtol=0, atol=1e-12 * scale.item()):
+            raise ValueError("matrix must be symmetric, got an asymmetric matrix")
+        chol, info = torch.linalg.cholesky_ex(matrix)
+        if info.item() != 0:
+            eig = torch.linalg.eigvalsh(matrix).min().item()
+            raise ValueError(
+                f"matrix must be positive definite, its smallest eigenvalue is {eig:.3g}"
+            )
+        if min_diag < 0:
+            raise ValueError(f"min_diag must be >= 0, got {min_diag}")
+        if (chol.diagonal() <= min_diag).any():
+            raise ValueError(f"Cholesky diagonal {chol.diagonal().tolist()} not > {min_diag}")
+        self.dim = matrix.shape[0]
+        self.learnable = bool(learnable)
+        self.min_diag = float(min_diag)
+        log_diag = torch.log(chol.diagonal() - self.min_diag)
+        lower = torch.tril(chol, -1)
+        if self.learnable:
+            self.log_diag = nn.Parameter(log_diag)
+            self.lower = nn.Parameter(lower)
+        else:
+            self.register_buffer("log_diag", log_diag)
+            self.register_buffer("lower", lower)
+
+    def cholesky(self) -> Tensor:
+        return torch.tril(self.lower, -1) + torch.diag_embed(
+            self.min_diag + torch.exp(self.log_diag)
+        )
+
+    def spec(self) -> dict:
+        return {
+            "type": "full",
+            "matrix": self.matrix().detach().cpu().tolist(),
+            "learnable": self.learnable,
+            "min_diag": self.min_diag,
+        }
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}, learnable={self.learnable}"
+
+
+def covariance_from_spec(spec: dict, dim: int, name: str) -> Covariance:
+    """Build a covariance module from a plain-data spec.
+
+    Accepted keys: ``std`` (diagonal) or ``matrix`` (full), ``type`` (``diagonal`` /
+    ``full``; inferred when absent), ``learnable`` (default true), ``min_std`` /
+    ``min_diag``. Exported specs carry both ``std`` and ``matrix``; ``type`` decides.
+
+    Args:
+        spec: the mapping.
+        dim: the dimension it must have.
+        name: the config path, used in error messages.
+    """
+    if not isinstance(spec, dict):
+        raise TypeError(f"{name} must be a mapping with 'std' or 'matrix', got {spec!r}")
+    allowed = {"type", "std", "matrix", "learnable", "min_std", "min_diag"}
+    unknown = set(spec) - allowed
+    if unknown:
+        raise ValueError(f"unknown key(s) {sorted(unknown)} in {name}; allowed: {sorted(allowed)}")
+    kind = spec.get("type", "full" if "matrix" in spec and "std" not in spec else "diagonal")
+    learnable = bool(spec.get("learnable", True))
+    if kind == "diagonal":
+        if "std" not in spec:
+            raise ValueError(f"{name}: type 'diagonal' needs 'std'")
+        cov = DiagonalCovariance(
+            spec["std"], learnable=learnable, min_std=float(spec.get("min_std", 1e-9))
+        )
+    elif kind == "full":
+        if "matrix" not in spec:
+            raise ValueError(f"{name}: type 'full' needs 'matrix'")
+        cov = FullCovariance(
+            spec["matrix"], learnable=learnable, min_diag=float(spec.get("min_diag", 1e-9))
+        )
+    else:
+        raise ValueError(f"{name}.type must be 'diagonal' or 'full', got {kind!r}")
+    if cov.dim != dim:
+        raise ValueError(f"{name} has dimension {cov.dim}, expected {dim}")
+    return cov
