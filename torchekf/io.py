@@ -1,0 +1,213 @@
+"""Files: the npz data format and the exported parameter files.
+
+**Data (.npz)** — one file holds B sequences of T steps:
+
+==================  ==================  =============================================
+key                 shape               meaning
+==================  ==================  =============================================
+``controls``        (B, T, du)          u_t, applied in the prediction to step t
+``meas_<name>``     (B, T, K, m)        sensor ``<name>``: K blocks (landmarks) of m
+``mask_<name>``     (B, T, K) bool      optional; true where measured (NaN = missing)
+``initial_mean``    (B, n)              belief at step −1
+``initial_cov``     (B, n, n)           belief covariance at step −1
+``dt``              ()                  step length in seconds
+``states``          (B, T, n)           optional ground truth
+==================  ==================  =============================================
+
+**Params** — ``<stem>.yaml`` is a filter spec (see :mod:`torchekf.spec`) with every value
+resolved and learned values in place (noise as ``std`` and full ``matrix``, the camera
+extrinsic M with p_cam = M · p_robot, landmarks, intrinsics, ``dt``), and
+``<stem>.safetensors`` holds the same tensors (``Q``, ``R.<name>``, ``std.*``,
+``intrinsics.<name>``) plus the exact module state (``state.*``). Loading the pair
+reproduces the filter bit for bit; the YAML alone reproduces it to float64 round-off.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from torch import Tensor
+
+from torchekf.filter import ExtendedKalmanFilter, check_dt
+from torchekf.spec import build_filter, filter_spec
+
+__all__ = ["load_data", "save_data", "export_params", "load_params", "SequenceData"]
+
+CONVENTIONS = {
+    "time": "initial belief at step -1; step t predicts with controls[:, t], then updates",
+    "extrinsic": "p_sensor = M @ p_robot (robot -> sensor), homogeneous 4x4",
+    "noise": "std = sqrt(diag(matrix)); process noise in the state's tangent space",
+    "angles": "radians, wrapped to (-pi, pi]",
+}
+
+SequenceData = dict[str, Tensor]
+
+
+def save_data(path: str | Path, data: Mapping[str, Tensor]) -> None:
+    """Write a data dict (see the module docstring) to an ``.npz`` file."""
+    arrays = {
+        k: (v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v))
+        for k, v in data.items()
+    }
+    np.savez_compressed(path, **arrays)
+
+
+def load_data(
+    path: str | Path, ekf: ExtendedKalmanFilter | None = None, dtype: torch.dtype | None = None
+) -> SequenceData:
+    """Read and validate an ``.npz`` data file.
+
+    Args:
+        path: the file.
+        ekf: when given, check shapes against its models (du, n, K, m per sensor).
+        dtype: float dtype of the tensors (default: torch's default dtype).
+
+    Returns:
+        A dict with ``controls``, ``initial_mean``, ``initial_cov``, ``dt`` (0-d),
+        optional ``states``, and per sensor ``meas_<name>`` and ``mask_<name>`` (the
+        mask is built when absent; NaN measurements are masked out).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"data file not found: {path}")
+    dtype = dtype or torch.get_default_dtype()
+    with np.load(path) as npz:
+        raw = {k: npz[k] for k in npz.files}
+    for key in ("controls", "initial_mean", "initial_cov", "dt"):
+        if key not in raw:
+            raise ValueError(f"{path.name} lacks the required array {key!r}; has {sorted(raw)}")
+    allowed_prefix = ("meas_", "mask_")
+    unknown = [
+        k
+        for k in raw
+        if k not in ("controls", "initial_mean", "initial_cov", "dt", "states")
+        and not k.startswith(allowed_prefix)
+    ]
+    if unknown:
+        raise ValueError(f"{path.name} has unknown array(s) {unknown}")
+    out: SequenceData = {}
+    for key, arr in raw.items():
+        if key.startswith("mask_"):
+            if arr.dtype != np.bool_:
+                raise ValueError(f"{key} must be a bool array, got {arr.dtype}")
+            out[key] = torch.from_numpy(arr)
+        else:
+            out[key] = torch.from_numpy(np.asarray(arr, dtype=np.float64)).to(dtype)
+    check_dt(out["dt"])
+    controls = out["controls"]
+    if controls.ndim != 3:
+        raise ValueError(f"controls must have shape (B, T, du), got {tuple(controls.shape)}")
+    batch, steps = controls.shape[:2]
+    sensors = [k[5:] for k in out if k.startswith("meas_")]
+    if not sensors:
+        raise ValueError(f"{path.name} has no meas_<name> array")
+    for key in [k for k in out if k.startswith("mask_")]:
+        if key[5:] not in sensors:
+            raise ValueError(f"{key} has no matching meas_{key[5:]}")
+    for name in sensors:
+        z = out[f"meas_{name}"]
+        if z.ndim != 4 or z.shape[:2] != (batch, steps):
+            raise ValueError(
+                f"meas_{name} must have shape (B={batch}, T={steps}, K, m), got {tuple(z.shape)}"
+            )
+        present = torch.isfinite(z).all(-1)
+        mask = out.get(f"mask_{name}")
+        if mask is not None and mask.shape != z.shape[:3]:
+            raise ValueError(
+                f"mask_{name} must have shape {tuple(z.shape[:3])}, got {tuple(mask.shape)}"
+            )
+        out[f"mask_{name}"] = present if mask is None else mask & present
+    if ekf is not None:
+        ekf.validate_inputs(
+            controls,
+            {n: out[f"meas_{n}"] for n in sensors},
+            out["initial_mean"],
+            out["initial_cov"],
+            {n: out[f"mask_{n}"] for n in sensors},
+        )
+    if "states" in out and out["states"].shape[:2] != (batch, steps):
+        raise ValueError(f"states must have shape (B, T, n), got {tuple(out['states'].shape)}")
+    return out
+
+
+def _tensors_for_export(ekf: ExtendedKalmanFilter) -> dict[str, Tensor]:
+    tensors = {"Q": ekf.process_noise.matrix(), "std.Q": ekf.process_noise.std()}
+    for name, noise in ekf.measurement_noise.items():
+        tensors[f"R.{name}"] = noise.matrix()
+        tensors[f"std.R.{name}"] = noise.std()
+        model = ekf.sensors[name]
+        if hasattr(model, "intrinsics"):
+            tensors[f"intrinsics.{name}"] = model.intrinsics.values()
+            tensors[f"K.{name}"] = model.intrinsics.matrix()
+        if hasattr(model, "extrinsic"):
+            tensors[f"extrinsic.{name}"] = model.extrinsic
+    for key, value in ekf.state_dict().items():
+        tensors[f"state.{key}"] = value
+    return {k: v.detach().cpu().clone().contiguous() for k, v in tensors.items()}
+
+
+def export_params(
+    ekf: ExtendedKalmanFilter, path: str | Path, dt: float, extra: Mapping[str, Any] | None = None
+) -> tuple[Path, Path]:
+    """Write ``<path>.yaml`` and ``<path>.safetensors`` describing the filter.
+
+    Args:
+        ekf: the (learned) filter.
+        path: output path; its suffix is replaced.
+        dt: the step length the filter runs at.
+        extra: additional YAML entries (e.g. training metrics) under ``info``.
+
+    Returns:
+        The two paths written.
+    """
+    from safetensors.torch import save_file
+
+    from torchekf import __version__
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    spec = {"torchekf_version": __version__, "conventions": CONVENTIONS, **filter_spec(ekf, dt)}
+    if extra:
+        spec["info"] = dict(extra)
+    yaml_path, st_path = path.with_suffix(".yaml"), path.with_suffix(".safetensors")
+    yaml_path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    save_file(_tensors_for_export(ekf), str(st_path))
+    return yaml_path, st_path
+
+
+def load_params(
+    path: str | Path, dtype: torch.dtype = torch.float64
+) -> tuple[ExtendedKalmanFilter, float]:
+    """Rebuild a filter from exported params.
+
+    Args:
+        path: the ``.yaml`` file (a ``.safetensors`` beside it is used for the exact state).
+        dtype: dtype of the rebuilt filter.
+
+    Returns:
+        ``(filter, dt)``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"params file not found: {path}")
+    spec = yaml.safe_load(path.read_text())
+    if not isinstance(spec, dict):
+        raise ValueError(f"{path} is not a params YAML mapping")
+    spec = dict(spec)
+    spec.pop("info", None)
+    if "dt" not in spec:
+        raise ValueError(f"{path} has no 'dt'")
+    ekf = build_filter(spec, base_dir=path.parent, dtype=dtype)
+    st_path = path.with_suffix(".safetensors")
+    if st_path.is_file():
+        from safetensors.torch import load_file
+
+        tensors = load_file(str(st_path))
+        state = {k[len("state.") :]: v for k, v in tensors.items() if k.startswith("state.")}
+        ekf.load_state_dict(state)
+    return ekf, check_dt(spec["dt"])

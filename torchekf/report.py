@@ -1,0 +1,92 @@
+"""Human-readable summaries of a filter's parameters and of filter accuracy."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+
+from torchekf.filter import ExtendedKalmanFilter, FilterResult
+
+__all__ = ["parameter_values", "format_table", "position_rmse", "nis_ratio"]
+
+
+def _names(obj, attr: str, count: int) -> list[str]:
+    names = getattr(obj, attr, None)
+    return (
+        list(names) if names is not None and len(names) == count else [str(i) for i in range(count)]
+    )
+
+
+@torch.no_grad()
+def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
+    """The values people tune: noise standard deviations, intrinsics, geometry.
+
+    Returns:
+        name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``,
+        ``motion.wheelbase``.
+    """
+    out: dict[str, float] = {}
+    q_names = _names(ekf.motion, "tangent_names", ekf.tangent_dim)
+    for name, value in zip(q_names, ekf.process_noise.std().tolist()):
+        out[f"Q.std[{name}]"] = value
+    for sensor, noise in ekf.measurement_noise.items():
+        model = ekf.sensors[sensor]
+        for name, value in zip(_names(model, "measurement_names", noise.dim), noise.std().tolist()):
+            out[f"R.{sensor}.std[{name}]"] = value
+        if hasattr(model, "intrinsics"):
+            for key, value in model.intrinsics.spec().items():
+                out[f"{sensor}.{key}"] = value
+    for attr in ("wheelbase", "axle_length"):
+        value = getattr(ekf.motion, attr, None)
+        if value is not None:
+            out[f"motion.{attr}"] = float(value)
+    return out
+
+
+def format_table(
+    learned: Mapping[str, float],
+    initial: Mapping[str, float] | None = None,
+    true: Mapping[str, float] | None = None,
+) -> str:
+    """A text table parameter | true | initial | learned | error (when true is known)."""
+    header = ["parameter"] + (["true"] if true else []) + (["initial"] if initial else [])
+    header += ["learned"] + (["error"] if true else [])
+    rows = [header]
+    for key, value in learned.items():
+        row = [key]
+        if true:
+            row.append(f"{true[key]:.6g}" if key in true else "-")
+        if initial:
+            row.append(f"{initial[key]:.6g}" if key in initial else "-")
+        row.append(f"{value:.6g}")
+        if true:
+            if key not in true:
+                row.append("-")
+            elif key.endswith((".cx", ".cy", ".skew")):
+                row.append(f"{value - true[key]:+.3f} px")
+            else:
+                row.append(f"{100 * (value / true[key] - 1):+.2f} %")
+        rows.append(row)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def position_rmse(ekf: ExtendedKalmanFilter, result: FilterResult, states: torch.Tensor) -> float:
+    """RMSE of the position components (the motion model's ``position_indices``).
+
+    Args:
+        ekf: the filter (for the state space and the position indices).
+        result: its output over ``(B, T)``.
+        states: ground truth ``(B, T, n)``.
+    """
+    err = ekf.motion.state_space.local(result.mean, states)
+    index = list(getattr(ekf.motion, "position_indices", range(err.shape[-1])))
+    return err[..., index].pow(2).sum(-1).mean().sqrt().item()
+
+
+def nis_ratio(result: FilterResult) -> float:
+    """Σ NIS / Σ measurement scalars: 1 for a consistent filter."""
+    return (result.nis.sum() / result.count.sum().clamp_min(1)).item()

@@ -1,0 +1,235 @@
+"""Batched, seeded simulation of trajectories and measurements from a filter's own models.
+
+For each sequence b and step t = 0..T−1 (the EKF time convention):
+
+    x_t = f(x_{t−1}, u_t) ⊕ L_Q ε_t,            ε_t ~ N(0, I)      (x_{−1} the initial state)
+    z_{t,k} = h_k(x_t) ⊕ L_R η_{t,k},           η_{t,k} ~ N(0, I)
+    mask_{t,k} = visible_k(x_t) and (t mod rate = 0)
+
+The filter's prior is x̂_{−1} = x_{−1} + σ₀ ⊙ ξ with P_{−1} = diag(σ₀²), so the prior is
+consistent with the truth. Missing measurements are NaN and masked.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from torchekf.filter import ExtendedKalmanFilter, check_dt
+from torchekf.spec import ConfigError, build_filter, check_keys
+
+__all__ = ["smooth_controls", "simulate", "simulate_from_spec"]
+
+
+def smooth_controls(
+    num_sequences: int,
+    num_steps: int,
+    dt: float,
+    mean,
+    amplitude,
+    period=(3.0, 20.0),
+    *,
+    generator: torch.Generator,
+    num_sines: int = 3,
+) -> Tensor:
+    """Random smooth controls: a mean plus sums of sinusoids with random periods and phases.
+
+    u_{t,j} = mean_j + amplitude_j / √S · Σ_s sin(2π t τ / P_s + φ_s),
+    P_s ~ U(period), φ_s ~ U(0, 2π), independently per sequence and component.
+
+    Args:
+        num_sequences: B. num_steps: T. dt: τ.
+        mean: ``(du,)``. amplitude: ``(du,)``.
+        period: (min, max) period in seconds.
+        generator: the random generator.
+        num_sines: S.
+
+    Returns:
+        ``(B, T, du)``.
+    """
+    mean_t = torch.as_tensor(mean, dtype=torch.float64)
+    amp_t = torch.as_tensor(amplitude, dtype=torch.float64)
+    if mean_t.ndim != 1 or amp_t.shape != mean_t.shape:
+        raise ValueError(
+            f"controls.mean and controls.amplitude must be vectors of one length, got "
+            f"{tuple(mean_t.shape)} and {tuple(amp_t.shape)}"
+        )
+    lo, hi = float(period[0]), float(period[1])
+    if not 0 < lo <= hi:
+        raise ValueError(f"controls.period must be (min, max) with 0 < min <= max, got {period!r}")
+    du = mean_t.numel()
+    shape = (num_sequences, 1, du, num_sines)
+    periods = lo + (hi - lo) * torch.rand(shape, generator=generator, dtype=torch.float64)
+    phases = 2 * math.pi * torch.rand(shape, generator=generator, dtype=torch.float64)
+    time = (torch.arange(num_steps, dtype=torch.float64) * dt)[None, :, None, None]
+    waves = torch.sin(2 * math.pi * time / periods + phases).sum(-1) / math.sqrt(num_sines)
+    return (mean_t + amp_t * waves).to(torch.get_default_dtype())
+
+
+@torch.no_grad()
+def simulate(
+    ekf: ExtendedKalmanFilter,
+    controls: Tensor,
+    initial_state: Tensor,
+    initial_std: Tensor,
+    dt: float,
+    *,
+    generator: torch.Generator,
+    rates: Mapping[str, int] | None = None,
+) -> dict[str, Tensor]:
+    """Simulate ground truth and measurements with the models and noise of ``ekf``.
+
+    Args:
+        ekf: the filter whose models and (true) noise generate the data.
+        controls: ``(B, T, du)``.
+        initial_state: true x_{−1}, ``(B, n)``.
+        initial_std: σ₀ of the prior, ``(d,)``.
+        dt: τ.
+        generator: the random generator.
+        rates: sensor name → k: the sensor measures at steps t with t mod k = 0.
+
+    Returns:
+        A dict in the npz data format: ``controls``, ``states`` (B, T, n),
+        ``initial_mean`` (B, n), ``initial_cov`` (B, d, d), ``dt``, and per sensor
+        ``meas_<name>`` (B, T, K, m) and ``mask_<name>`` (B, T, K).
+    """
+    dt = check_dt(dt)
+    rates = dict(rates or {})
+    unknown = set(rates) - set(ekf.sensors)
+    if unknown:
+        raise ValueError(f"rates names unknown sensor(s) {sorted(unknown)}")
+    dtype = controls.dtype
+    space = ekf.motion.state_space
+    batch, steps = controls.shape[:2]
+    d = space.tangent_dim
+    initial_std = torch.as_tensor(initial_std, dtype=dtype)
+    if initial_std.shape != (d,) or (initial_std <= 0).any():
+        raise ValueError(f"initial_std must be {d} values > 0, got {initial_std.tolist()}")
+
+    def noise(*shape: int) -> Tensor:
+        return torch.randn(*shape, generator=generator, dtype=torch.float64).to(dtype)
+
+    chol_q = ekf.process_noise.cholesky()
+    chol_r = {name: ekf.measurement_noise[name].cholesky() for name in ekf.sensors}
+    state = initial_state
+    states = []
+    meas: dict[str, list[Tensor]] = {name: [] for name in ekf.sensors}
+    masks: dict[str, list[Tensor]] = {name: [] for name in ekf.sensors}
+    for t in range(steps):
+        state = space.retract(ekf.motion(state, controls[:, t], dt), noise(batch, d) @ chol_q.mT)
+        states.append(state)
+        for name, model in ekf.sensors.items():
+            clean = model(state)
+            k, m = clean.shape[-2:]
+            z = model.measurement_space.retract(clean, noise(batch, k, m) @ chol_r[name].mT)
+            mask = model.visible(state)
+            if t % rates.get(name, 1) != 0:
+                mask = torch.zeros_like(mask)
+            meas[name].append(torch.where(mask[..., None], z, torch.full_like(z, math.nan)))
+            masks[name].append(mask)
+    prior_mean = space.retract(initial_state, noise(batch, d) * initial_std)
+    out = {
+        "controls": controls,
+        "states": torch.stack(states, 1),
+        "initial_mean": prior_mean,
+        "initial_cov": torch.diag_embed(initial_std**2).expand(batch, d, d).clone(),
+        "dt": torch.tensor(dt, dtype=dtype),
+    }
+    for name in ekf.sensors:
+        out[f"meas_{name}"] = torch.stack(meas[name], 1)
+        out[f"mask_{name}"] = torch.stack(masks[name], 1)
+    return out
+
+
+SIMULATION_KEYS = {
+    "num_sequences",
+    "num_steps",
+    "dt",
+    "seed",
+    "filter",
+    "controls",
+    "initial_state",
+    "initial_std",
+    "rates",
+}
+
+
+def simulate_from_spec(
+    spec: Mapping[str, Any],
+    *,
+    seed: int | None = None,
+    num_sequences: int | None = None,
+    base_dir=None,
+) -> tuple[dict[str, Tensor], ExtendedKalmanFilter]:
+    """Simulate a data set from a simulation spec.
+
+    The spec has keys ``num_sequences``, ``num_steps``, ``dt``, ``seed``, ``filter`` (the
+    true filter spec), ``controls`` (``mean``, ``amplitude``, ``period``),
+    ``initial_state`` (``low``, ``high``: the true initial state is uniform in that box),
+    ``initial_std`` (σ₀ of the filter's prior) and optional ``rates``.
+
+    Args:
+        spec: the simulation spec.
+        seed: overrides ``spec['seed']`` (e.g. a held-out set).
+        num_sequences: overrides ``spec['num_sequences']``.
+        base_dir: directory for relative paths in the filter spec.
+
+    Returns:
+        ``(data, true_filter)`` with ``data`` as from :func:`simulate`.
+    """
+    spec = dict(spec)
+    required = {
+        "num_sequences",
+        "num_steps",
+        "dt",
+        "filter",
+        "controls",
+        "initial_state",
+        "initial_std",
+    }
+    check_keys(spec, "simulation", SIMULATION_KEYS, required)
+    ctrl = spec["controls"]
+    check_keys(ctrl, "simulation.controls", {"mean", "amplitude", "period"}, {"mean", "amplitude"})
+    init = spec["initial_state"]
+    check_keys(init, "simulation.initial_state", {"low", "high"}, {"low", "high"})
+    try:
+        dt = check_dt(spec["dt"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"simulation.dt: {err}") from err
+    batch = int(num_sequences if num_sequences is not None else spec["num_sequences"])
+    steps = int(spec["num_steps"])
+    if batch < 1 or steps < 1:
+        raise ConfigError(
+            f"simulation needs num_sequences >= 1 and num_steps >= 1, got {batch}, {steps}"
+        )
+    gen = torch.Generator().manual_seed(int(seed if seed is not None else spec.get("seed", 0)))
+    ekf = build_filter(spec["filter"], base_dir)
+    controls = smooth_controls(
+        batch,
+        steps,
+        dt,
+        ctrl["mean"],
+        ctrl["amplitude"],
+        ctrl.get("period", (3.0, 20.0)),
+        generator=gen,
+    )
+    if controls.shape[-1] != ekf.motion.control_dim:
+        raise ConfigError(
+            f"simulation.controls.mean has {controls.shape[-1]} entries, the motion model "
+            f"takes {ekf.motion.control_dim} controls"
+        )
+    low = torch.as_tensor(init["low"], dtype=torch.float64)
+    high = torch.as_tensor(init["high"], dtype=torch.float64)
+    n = ekf.state_dim
+    if low.shape != (n,) or high.shape != (n,) or (high < low).any():
+        raise ConfigError(f"simulation.initial_state needs low <= high with {n} values each")
+    unit = torch.rand(batch, n, generator=gen, dtype=torch.float64)
+    x0 = (low + (high - low) * unit).to(controls.dtype)
+    data = simulate(
+        ekf, controls, x0, spec["initial_std"], dt, generator=gen, rates=spec.get("rates")
+    )
+    return data, ekf

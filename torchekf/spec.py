@@ -1,0 +1,277 @@
+"""Build filters from plain-data specs (YAML configs, exported params) and back.
+
+A filter spec is a mapping::
+
+    dt: 0.1                                  # optional here; required in exported params
+    motion: {class: DifferentialDrive, integration: exact}
+    process_noise: {std: [0.02, 0.02, 0.005], learnable: true}
+    sensors:
+      camera:
+        model: {class: PinholeDepthCamera, intrinsics: {fx: .., fy: .., cx: .., cy: ..},
+                extrinsic: {urdf: diffdrive_camera.urdf, base_link: base_link,
+                            sensor_link: camera_optical_link},
+                landmarks: {random: {num: 60, low: [..], high: [..], seed: 1}}}
+        noise: {std: [1.5, 1.5, 0.05]}
+
+``class`` is a built-in name (see :data:`MOTION_MODELS`, :data:`OBSERVATION_MODELS`) or
+a dotted import path ``package.module.ClassName`` of a user model, in which case the
+other keys are its constructor's keyword arguments. Unknown keys are errors.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import inspect
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_urdf
+from torchekf.filter import ExtendedKalmanFilter, check_dt
+from torchekf.models import (
+    Ackermann,
+    ConstantVelocity,
+    DifferentialDrive,
+    LinearMotion,
+    LinearObservation,
+    MotionModel,
+    ObservationModel,
+    PinholeDepthCamera,
+    PinholeIntrinsics,
+)
+from torchekf.noise import covariance_from_spec
+
+__all__ = [
+    "MOTION_MODELS",
+    "OBSERVATION_MODELS",
+    "ConfigError",
+    "build_filter",
+    "default_dtype",
+    "filter_spec",
+    "random_landmarks",
+]
+
+
+class ConfigError(ValueError):
+    """A spec has an unknown or missing key, or a value of the wrong kind."""
+
+
+def check_keys(spec: Any, path: str, allowed: set[str], required: set[str] = frozenset()):
+    if not isinstance(spec, dict):
+        raise ConfigError(f"{path} must be a mapping, got {type(spec).__name__}: {spec!r}")
+    unknown = set(spec) - allowed
+    if unknown:
+        raise ConfigError(f"unknown key(s) {sorted(unknown)} in {path}; allowed: {sorted(allowed)}")
+    missing = required - set(spec)
+    if missing:
+        raise ConfigError(f"missing key(s) {sorted(missing)} in {path}")
+
+
+def _resolve_path(value: str, base_dir: Path | None) -> Path:
+    """A file path: as given, else relative to ``base_dir``, else a bundled example file."""
+    candidates = [Path(value)]
+    if base_dir is not None:
+        candidates.append(Path(base_dir) / value)
+    candidates.append(EXAMPLE_URDF.parent / Path(value).name)
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ConfigError(f"file {value!r} not found (tried {[str(c) for c in candidates]})")
+
+
+def random_landmarks(num: int, low, high, seed: int = 0) -> torch.Tensor:
+    """``num`` landmarks uniform in the box [low, high] (seeded). Returns ``(num, 3)``."""
+    low_t = torch.as_tensor(low, dtype=torch.float64)
+    high_t = torch.as_tensor(high, dtype=torch.float64)
+    if low_t.shape != (3,) or high_t.shape != (3,) or (high_t <= low_t).any():
+        raise ConfigError(f"landmarks.random needs low < high, each of 3 values; got {low}, {high}")
+    gen = torch.Generator().manual_seed(int(seed))
+    unit = torch.rand(int(num), 3, generator=gen, dtype=torch.float64)
+    return (low_t + (high_t - low_t) * unit).to(torch.get_default_dtype())
+
+
+def _landmarks(spec, path: str) -> torch.Tensor:
+    if isinstance(spec, dict):
+        check_keys(spec, path, {"random"}, {"random"})
+        rnd = spec["random"]
+        check_keys(rnd, f"{path}.random", {"num", "low", "high", "seed"}, {"num", "low", "high"})
+        return random_landmarks(rnd["num"], rnd["low"], rnd["high"], rnd.get("seed", 0))
+    return torch.as_tensor(spec, dtype=torch.get_default_dtype())
+
+
+def _extrinsic(spec, path: str, base_dir: Path | None) -> torch.Tensor:
+    if isinstance(spec, dict):
+        check_keys(spec, path, {"urdf", "base_link", "sensor_link"}, {"urdf", "sensor_link"})
+        urdf = _resolve_path(spec["urdf"], base_dir)
+        return extrinsic_from_urdf(urdf, spec.get("base_link", "base_link"), spec["sensor_link"])
+    return check_transform(spec, path)
+
+
+def _camera(spec: dict, path: str, base_dir: Path | None) -> PinholeDepthCamera:
+    allowed = {
+        "class",
+        "intrinsics",
+        "learn_intrinsics",
+        "learn_skew",
+        "extrinsic",
+        "landmarks",
+        "image_size",
+        "depth_range",
+    }
+    check_keys(spec, path, allowed, {"class", "intrinsics", "extrinsic", "landmarks"})
+    intr = spec["intrinsics"]
+    check_keys(
+        intr, f"{path}.intrinsics", {"fx", "fy", "cx", "cy", "skew"}, {"fx", "fy", "cx", "cy"}
+    )
+    intrinsics = PinholeIntrinsics(
+        float(intr["fx"]),
+        float(intr["fy"]),
+        float(intr["cx"]),
+        float(intr["cy"]),
+        float(intr.get("skew", 0.0)),
+        learnable=bool(spec.get("learn_intrinsics", True)),
+        learn_skew=bool(spec.get("learn_skew", False)),
+    )
+    kwargs = {k: spec[k] for k in ("image_size", "depth_range") if k in spec}
+    return PinholeDepthCamera(
+        _landmarks(spec["landmarks"], f"{path}.landmarks"),
+        intrinsics,
+        _extrinsic(spec["extrinsic"], f"{path}.extrinsic", base_dir),
+        **kwargs,
+    )
+
+
+def _from_signature(cls: type, spec: dict, path: str):
+    params = inspect.signature(cls).parameters
+    kwargs = {k: v for k, v in spec.items() if k != "class"}
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        check_keys(kwargs, path, set(params))
+    try:
+        return cls(**kwargs)
+    except TypeError as err:
+        raise ConfigError(f"{path}: cannot build {cls.__name__}: {err}") from err
+
+
+MOTION_MODELS: dict[str, type] = {
+    "DifferentialDrive": DifferentialDrive,
+    "Ackermann": Ackermann,
+    "LinearMotion": LinearMotion,
+    "ConstantVelocity": ConstantVelocity,
+}
+OBSERVATION_MODELS: dict[str, type] = {
+    "PinholeDepthCamera": PinholeDepthCamera,
+    "LinearObservation": LinearObservation,
+}
+
+
+def _import_class(name: str, path: str) -> type:
+    module, _, attr = name.rpartition(".")
+    if not module:
+        raise ConfigError(f"{path}.class {name!r} is neither built in nor a dotted import path")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"{path}.class {name!r} cannot be imported: {err}") from err
+
+
+def _build_model(spec, path: str, registry: dict[str, type], base: type, base_dir):
+    if not isinstance(spec, dict) or "class" not in spec:
+        raise ConfigError(f"{path} must be a mapping with a 'class' key, got {spec!r}")
+    name = spec["class"]
+    if name == "PinholeDepthCamera":
+        return _camera(spec, path, base_dir)
+    cls = registry.get(name) or _import_class(name, path)
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise ConfigError(f"{path}.class {name!r} is not a {base.__name__}")
+    return _from_signature(cls, spec, path)
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype | None) -> Iterator[None]:
+    """Temporarily set torch's default float dtype (no-op for None)."""
+    previous = torch.get_default_dtype()
+    if dtype is not None:
+        torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(previous)
+
+
+def build_filter(
+    spec: dict, base_dir: str | Path | None = None, dtype: torch.dtype | None = None
+) -> ExtendedKalmanFilter:
+    """Build an :class:`~torchekf.filter.ExtendedKalmanFilter` from a spec.
+
+    Args:
+        spec: the mapping described in the module docstring.
+        base_dir: directory against which relative file paths (URDF) are resolved.
+        dtype: dtype of its parameters and buffers (default: torch's default dtype).
+
+    Returns:
+        The filter.
+    """
+    with default_dtype(dtype):
+        return _build_filter(spec, base_dir)
+
+
+def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilter:
+    allowed = {"dt", "motion", "process_noise", "sensors", "torchekf_version", "conventions"}
+    check_keys(spec, "filter", allowed, {"motion", "process_noise", "sensors"})
+    if "dt" in spec:
+        try:
+            check_dt(spec["dt"])
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"filter.dt: {err}") from err
+    base_dir = Path(base_dir) if base_dir is not None else None
+    motion = _build_model(spec["motion"], "filter.motion", MOTION_MODELS, MotionModel, base_dir)
+    process_noise = covariance_from_spec(
+        spec["process_noise"], motion.state_space.tangent_dim, "filter.process_noise"
+    )
+    if not isinstance(spec["sensors"], dict) or not spec["sensors"]:
+        raise ConfigError("filter.sensors must be a non-empty mapping name -> {model, noise}")
+    sensors, noises = {}, {}
+    for name, sensor in spec["sensors"].items():
+        path = f"filter.sensors.{name}"
+        check_keys(sensor, path, {"model", "noise"}, {"model", "noise"})
+        model = _build_model(
+            sensor["model"], f"{path}.model", OBSERVATION_MODELS, ObservationModel, base_dir
+        )
+        sensors[name] = model
+        noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")
+    return ExtendedKalmanFilter(motion, process_noise, sensors, noises)
+
+
+def _noise_spec(cov) -> dict:
+    out = cov.spec()
+    out["std"] = cov.std().detach().cpu().tolist()
+    out["matrix"] = cov.matrix().detach().cpu().tolist()
+    return out
+
+
+def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
+    """The spec of a filter with its current (e.g. learned) values, fully resolved.
+
+    Noise entries carry both the standard deviations and the full matrices; landmarks
+    and extrinsics are explicit arrays.
+
+    Args:
+        ekf: the filter.
+        dt: the step length the filter was trained at (written when given).
+    """
+    for part in [ekf.motion, *ekf.sensors.values()]:
+        if not hasattr(part, "spec"):
+            raise TypeError(f"{type(part).__name__} has no spec() method; it cannot be exported")
+    out: dict[str, Any] = {}
+    if dt is not None:
+        out["dt"] = check_dt(dt)
+    out["motion"] = ekf.motion.spec()
+    out["process_noise"] = _noise_spec(ekf.process_noise)
+    out["sensors"] = {
+        name: {"model": model.spec(), "noise": _noise_spec(ekf.measurement_noise[name])}
+        for name, model in ekf.sensors.items()
+    }
+    return out
