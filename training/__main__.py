@@ -1,0 +1,3 @@
+from training.cli import cli_main
+
+cli_main()

@@ -1,0 +1,211 @@
+"""LightningModule that learns a filter's noise and calibration parameters."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import torch
+
+from torchekf.filter import ExtendedKalmanFilter, FilterResult
+from torchekf.io import export_params
+from torchekf.report import format_table, nis_ratio, parameter_values, position_rmse
+from torchekf.spec import ConfigError, build_filter
+
+__all__ = ["EKFLearner", "LOSSES"]
+
+LOSSES = ("innovation_nll", "state_nll", "state_mse")
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def run_filter(ekf: ExtendedKalmanFilter, batch: dict[str, torch.Tensor]) -> FilterResult:
+    """Run ``ekf`` on a collated batch of the npz format."""
+    dt = batch["dt"]
+    if dt.ndim and not torch.all(dt == dt.reshape(-1)[0]):
+        raise ValueError("all sequences of a batch must share one dt")
+    sensors = [k[5:] for k in batch if k.startswith("meas_")]
+    return ekf(
+        batch["controls"],
+        {n: batch[f"meas_{n}"] for n in sensors},
+        batch["initial_mean"],
+        batch["initial_cov"],
+        dt.reshape(-1)[0].item(),
+        {n: batch[f"mask_{n}"] for n in sensors if f"mask_{n}" in batch},
+        return_innovations=False,
+    )
+
+
+def filter_loss(
+    ekf: ExtendedKalmanFilter, result: FilterResult, batch: dict[str, torch.Tensor], loss: str
+) -> torch.Tensor:
+    """The training loss, averaged per sequence and step.
+
+    * ``innovation_nll``: −(1/BT) Σ log p(y_t | y_<t) — needs no ground truth.
+    * ``state_nll``: (1/BT) Σ ½ (eᵀP⁻¹e + log det P + d log 2π), e = local(x̂, x).
+    * ``state_mse``: (1/BT) Σ ‖e‖² (identifies only ratios of P₀, Q, R).
+    """
+    steps = result.mean.shape[0] * result.mean.shape[1]
+    if loss == "innovation_nll":
+        return -result.log_likelihood.sum() / steps
+    if "states" not in batch:
+        raise ValueError(f"loss {loss!r} needs ground-truth 'states' in the data")
+    err = ekf.motion.state_space.local(result.mean, batch["states"])
+    if loss == "state_mse":
+        return err.pow(2).sum() / steps
+    chol = torch.linalg.cholesky(result.cov)
+    white = torch.linalg.solve_triangular(chol, err[..., None], upper=False)[..., 0]
+    logdet = 2 * torch.log(chol.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    d = err.shape[-1]
+    return 0.5 * (white.pow(2).sum(-1) + logdet + d * math.log(2 * math.pi)).sum() / steps
+
+
+class EKFLearner(L.LightningModule):
+    """Learn Q, R and calibration of a filter by gradient descent through the EKF.
+
+    Args:
+        filter: the filter spec with the *initial* values (see :mod:`torchekf.spec`).
+        loss: one of ``innovation_nll`` (default), ``state_nll``, ``state_mse``.
+        optimizer: ``{name: lbfgs, lr, max_iter, history_size}`` (full-batch L-BFGS with a
+            strong-Wolfe line search, the default) or ``{name: adam, lr}``.
+        export_path: where the learned params (``.yaml`` + ``.safetensors``) are written
+            at the end of fitting; None to skip.
+        dtype: ``float64`` (default) or ``float32``.
+    """
+
+    def __init__(
+        self,
+        filter: dict[str, Any],
+        loss: str = "innovation_nll",
+        optimizer: dict[str, Any] | None = None,
+        export_path: str | None = "learned_params.yaml",
+        dtype: str = "float64",
+    ) -> None:
+        super().__init__()
+        if loss not in LOSSES:
+            raise ConfigError(f"loss must be one of {LOSSES}, got {loss!r}")
+        if dtype not in DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.optimizer_spec = dict(optimizer or {"name": "lbfgs"})
+        name = self.optimizer_spec.get("name", "lbfgs")
+        allowed = {"lbfgs": {"name", "lr", "max_iter", "history_size"}, "adam": {"name", "lr"}}
+        if name not in allowed:
+            raise ConfigError(f"optimizer.name must be 'lbfgs' or 'adam', got {name!r}")
+        unknown = set(self.optimizer_spec) - allowed[name]
+        if unknown:
+            raise ConfigError(f"unknown key(s) {sorted(unknown)} in optimizer ({name})")
+        self.save_hyperparameters()
+        self.loss_name = loss
+        self.export_path = export_path
+        self.ekf = build_filter(filter, dtype=DTYPES[dtype])
+        if not any(p.requires_grad for p in self.ekf.parameters()):
+            raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
+        self.initial_values = parameter_values(self.ekf)
+        self.dt: float | None = None
+        self.summary: dict[str, Any] = {}
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> FilterResult:
+        return run_filter(self.ekf, batch)
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        self.dt = float(batch["dt"].reshape(-1)[0])
+        loss = filter_loss(self.ekf, self(batch), batch, self.loss_name)
+        self.log(
+            "train_loss",
+            loss,
+            prog_bar=True,
+            on_step=True,
+            on_epoch=False,
+            batch_size=batch["controls"].shape[0],
+        )
+        return loss
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        result = self(batch)
+        size = batch["controls"].shape[0]
+        self.log(
+            "val_nll",
+            filter_loss(self.ekf, result, batch, "innovation_nll"),
+            prog_bar=True,
+            batch_size=size,
+        )
+        self.log("val_nis_ratio", nis_ratio(result), batch_size=size)
+        if "states" in batch:
+            self.log(
+                "val_rmse",
+                position_rmse(self.ekf, result, batch["states"]),
+                prog_bar=True,
+                batch_size=size,
+            )
+
+    def on_train_epoch_end(self) -> None:
+        values = parameter_values(self.ekf)
+        self.log_dict({k: float(v) for k, v in values.items()}, batch_size=1)
+        shown = ", ".join(f"{k}={v:.5g}" for k, v in values.items())
+        self.print(f"epoch {self.current_epoch}: {shown}")
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        spec = self.optimizer_spec
+        params = [p for p in self.ekf.parameters() if p.requires_grad]
+        if spec.get("name", "lbfgs") == "adam":
+            return torch.optim.Adam(params, lr=float(spec.get("lr", 0.05)))
+        return torch.optim.LBFGS(
+            params,
+            lr=float(spec.get("lr", 1.0)),
+            max_iter=int(spec.get("max_iter", 20)),
+            history_size=int(spec.get("history_size", 20)),
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-10,
+            tolerance_change=1e-14,
+        )
+
+    @torch.no_grad()
+    def evaluate(
+        self, ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor]
+    ) -> dict[str, float]:
+        """Held-out metrics of ``ekf``: innovation NLL, NIS ratio, position RMSE."""
+        batch = {k: v.to(self.device) for k, v in data.items()}
+        result = run_filter(ekf, batch)
+        out = {
+            "nll": filter_loss(ekf, result, batch, "innovation_nll").item(),
+            "nis_ratio": nis_ratio(result),
+        }
+        if "states" in batch:
+            out["position_rmse"] = position_rmse(ekf, result, batch["states"])
+        return out
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # `torchekf export` needs the step length the parameters belong to.
+        checkpoint["torchekf_dt"] = self.dt
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.dt = checkpoint.get("torchekf_dt")
+
+    def on_fit_end(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        true_filter = getattr(dm, "true_filter", None)
+        true_values = parameter_values(true_filter) if true_filter is not None else None
+        learned = parameter_values(self.ekf)
+        self.summary = {"learned": learned, "initial": self.initial_values, "true": true_values}
+        lines = ["", format_table(learned, self.initial_values, true_values)]
+        val = getattr(dm, "val_data", None)
+        if val is not None:
+            metrics = self.evaluate(self.ekf, val)
+            self.summary["held_out"] = metrics
+            lines.append(
+                "held-out (learned): " + ", ".join(f"{k}={v:.6g}" for k, v in metrics.items())
+            )
+            if true_filter is not None:
+                ref = self.evaluate(true_filter.to(self.device), val)
+                self.summary["held_out_true_params"] = ref
+                lines.append(
+                    "held-out (true)   : " + ", ".join(f"{k}={v:.6g}" for k, v in ref.items())
+                )
+                if "position_rmse" in metrics:
+                    ratio = metrics["position_rmse"] / ref["position_rmse"] - 1
+                    lines.append(f"position RMSE, learned vs true parameters: {100 * ratio:+.2f} %")
+        if self.export_path and self.dt is not None:
+            info = {k: v for k, v in self.summary.items() if k.startswith("held_out")}
+            paths = export_params(self.ekf, self.export_path, self.dt, extra=info or None)
+            lines.append(f"exported {paths[0]} and {paths[1]}")
+        self.print("\n".join(lines))
