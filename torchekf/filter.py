@@ -91,6 +91,9 @@ def predict(
     Returns:
         ``(mean (B, n), cov (B, d, d))``.
     """
+    n, d = motion.state_space.dim, motion.state_space.tangent_dim
+    _check_shape("mean", mean, (mean.shape[0], n), "B, n")
+    _check_shape("cov", cov, (mean.shape[0], d, d), "B, d, d")
     nxt, jac = motion.jacobian(mean, control, dt)
     return nxt, symmetrize(jac @ cov @ jac.mT + process_cov)
 
@@ -106,7 +109,7 @@ class UpdateResult:
         nis: normalised innovation squared yᵀS⁻¹y ``(B,)``.
         count: number of measurement *scalars* used ``(B,)`` (the expected NIS).
         innovation: y_i = local(h(x⁻), z_i) ``(B, K, m)``; 0 where masked.
-        innovation_cov: per-block S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)`` or None.
+        innovation_cov: per-block S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)`` (0 where unused) or None.
         used: the mask that was applied ``(B, K)``.
     """
 
@@ -149,6 +152,11 @@ def update(
     Returns:
         :class:`UpdateResult`.
     """
+    batch = mean.shape[0]
+    d = model.state_space.tangent_dim
+    _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
+    _check_shape("cov", cov, (batch, d, d), "B, d, d")
+    _check_shape("measurement", measurement, (batch, None, model.measurement_dim), "B, K, m")
     present = torch.isfinite(measurement).all(-1)
     if mask is not None:
         present = present & mask
@@ -172,7 +180,6 @@ def update(
     z = torch.where(used[..., None], measurement, pred.detach())
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
-    d = cov.shape[-1]
 
     chol_p = _cholesky(cov, "the predicted covariance P")
     # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
@@ -200,8 +207,8 @@ def update(
 
     innov_cov = None
     if return_innovation_cov:
-        hp = jac @ chol_p[:, None]
-        innov_cov = symmetrize(hp @ hp.mT + noise_chol @ noise_chol.mT)
+        hp = torch.einsum("bkmd,bde->bkme", jac, chol_p)
+        innov_cov = symmetrize(hp @ hp.mT + noise_chol @ noise_chol.mT) * weight[..., None, None]
     if index is not None:
         innov = _scatter_blocks(innov, index, num_blocks)
         used = _scatter_blocks(used, index, num_blocks)
@@ -257,7 +264,7 @@ def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     ok = t.ndim == len(expected) and all(e is None or s == e for s, e in zip(t.shape, expected))
     if not ok:
-        shown = tuple("*" if e is None else e for e in expected)
+        shown = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
         raise ValueError(f"{name} must have shape {shown} ({what}), got {tuple(t.shape)}")
 
 

@@ -33,14 +33,20 @@ from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_ur
 from torchekf.filter import ExtendedKalmanFilter, check_dt
 from torchekf.models import (
     Ackermann,
+    BearingSensor,
     ConstantVelocity,
     DifferentialDrive,
+    EncoderDifferentialDrive,
     LinearMotion,
     LinearObservation,
     MotionModel,
     ObservationModel,
     PinholeDepthCamera,
     PinholeIntrinsics,
+    RangeAzimuthElevationLidar,
+    RangeAzimuthLidar,
+    RangeBearingSensor,
+    RangeSensor,
 )
 from torchekf.noise import covariance_from_spec
 
@@ -160,10 +166,16 @@ MOTION_MODELS: dict[str, type] = {
     "Ackermann": Ackermann,
     "LinearMotion": LinearMotion,
     "ConstantVelocity": ConstantVelocity,
+    "EncoderDifferentialDrive": EncoderDifferentialDrive,
 }
 OBSERVATION_MODELS: dict[str, type] = {
     "PinholeDepthCamera": PinholeDepthCamera,
     "LinearObservation": LinearObservation,
+    "RangeSensor": RangeSensor,
+    "BearingSensor": BearingSensor,
+    "RangeBearingSensor": RangeBearingSensor,
+    "RangeAzimuthLidar": RangeAzimuthLidar,
+    "RangeAzimuthElevationLidar": RangeAzimuthElevationLidar,
 }
 
 
@@ -186,6 +198,11 @@ def _build_model(spec, path: str, registry: dict[str, type], base: type, base_di
     cls = registry.get(name) or _import_class(name, path)
     if not (isinstance(cls, type) and issubclass(cls, base)):
         raise ConfigError(f"{path}.class {name!r} is not a {base.__name__}")
+    spec = dict(spec)
+    if isinstance(spec.get("landmarks"), dict):
+        spec["landmarks"] = _landmarks(spec["landmarks"], f"{path}.landmarks")
+    if isinstance(spec.get("extrinsic"), dict):
+        spec["extrinsic"] = _extrinsic(spec["extrinsic"], f"{path}.extrinsic", base_dir)
     return _from_signature(cls, spec, path)
 
 

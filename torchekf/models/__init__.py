@@ -9,12 +9,17 @@ from torchekf.models.base import (
 )
 from torchekf.models.camera import PinholeDepthCamera, PinholeIntrinsics
 from torchekf.models.diffdrive import DifferentialDrive
+from torchekf.models.encoders import EncoderDifferentialDrive
+from torchekf.models.lidar import RangeAzimuthElevationLidar, RangeAzimuthLidar
 from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObservation
+from torchekf.models.range_bearing import BearingSensor, RangeBearingSensor, RangeSensor
 
 __all__ = [
     "Ackermann",
+    "BearingSensor",
     "ConstantVelocity",
     "DifferentialDrive",
+    "EncoderDifferentialDrive",
     "FunctionMotionModel",
     "FunctionObservationModel",
     "LinearMotion",
@@ -23,4 +28,8 @@ __all__ = [
     "ObservationModel",
     "PinholeDepthCamera",
     "PinholeIntrinsics",
+    "RangeAzimuthElevationLidar",
+    "RangeAzimuthLidar",
+    "RangeBearingSensor",
+    "RangeSensor",
 ]

@@ -87,6 +87,11 @@ class ConstantVelocity(MotionModel):
         self.num_axes = int(num_axes)
         self.state_space = VectorSpace(2 * self.num_axes)
         self.control_dim = 1
+        axes = "xyz" if self.num_axes <= 3 else [str(i) for i in range(self.num_axes)]
+        self.tangent_names = tuple(f"p{a}" for a in axes[: self.num_axes]) + tuple(
+            f"v{a}" for a in axes[: self.num_axes]
+        )
+        self.position_indices = tuple(range(self.num_axes))
 
     def transition(self, dt: float, like: Tensor) -> Tensor:
         """F for step τ. Returns ``(2a, 2a)`` with the dtype/device of ``like``."""

@@ -1,0 +1,51 @@
+"""Small shared builders for the tests (no assertions here)."""
+
+from __future__ import annotations
+
+import torch
+
+from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
+from torchekf.filter import ExtendedKalmanFilter
+from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
+from torchekf.noise import DiagonalCovariance, FullCovariance
+
+
+def camera_extrinsic() -> torch.Tensor:
+    return extrinsic_from_urdf(EXAMPLE_URDF, "base_link", "camera_optical_link")
+
+
+def ring_landmarks(num: int = 12, radius: float = 6.0, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    angle = torch.linspace(0, 2 * torch.pi, num + 1)[:-1]
+    r = radius + torch.rand(num, generator=gen) * 2.0
+    z = torch.rand(num, generator=gen) * 1.5
+    return torch.stack((r * torch.cos(angle), r * torch.sin(angle), z), -1)
+
+
+def camera_filter(num_landmarks: int = 12, full_r: bool = False, skew: float = 0.0):
+    cam = PinholeDepthCamera(
+        ring_landmarks(num_landmarks),
+        PinholeIntrinsics(520.0, 510.0, 318.0, 242.0, skew),
+        camera_extrinsic(),
+        image_size=(640, 480),
+        depth_range=(0.2, 12.0),
+    )
+    if full_r:
+        r = FullCovariance(torch.tensor([[4.0, 0.5, 0.01], [0.5, 3.0, 0.02], [0.01, 0.02, 0.01]]))
+    else:
+        r = DiagonalCovariance([2.0, 1.5, 0.05])
+    q = DiagonalCovariance([0.03, 0.02, 0.01])
+    return ExtendedKalmanFilter(DifferentialDrive(), q, {"camera": cam}, {"camera": r})
+
+
+def camera_data(ekf, batch: int = 3, steps: int = 20, seed: int = 0):
+    """Simulated data for ``ekf``: robots at the centre turning in place slowly."""
+    from torchekf.sim import simulate
+
+    gen = torch.Generator().manual_seed(seed)
+    controls = torch.stack(
+        (0.5 + 0.2 * torch.rand(batch, steps, generator=gen), 0.6 * torch.ones(batch, steps)), -1
+    )
+    x0 = torch.zeros(batch, 3)
+    x0[:, 2] = torch.rand(batch, generator=gen) * 6.0 - 3.0
+    return simulate(ekf, controls, x0, torch.tensor([0.1, 0.1, 0.05]), 0.1, generator=gen)

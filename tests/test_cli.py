@@ -1,0 +1,98 @@
+"""The ``torchekf`` console script: simulate, filter (batch inference), export."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from torchekf.cli import main
+from torchekf.io import export_params, load_data
+from torchekf.sim import simulate_from_spec
+
+CONFIG = Path("configs/diffdrive_camera.yaml")
+
+
+def small_config(tmp_path: Path) -> Path:
+    cfg = yaml.safe_load(CONFIG.read_text())
+    cfg["data"]["simulation"].update(num_sequences=5, num_steps=12)
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_simulate_then_filter_matches_the_library(tmp_path):
+    cfg_path = small_config(tmp_path)
+    data_path = tmp_path / "data.npz"
+    main(["simulate", "--config", str(cfg_path), "--output", str(data_path)])
+    sim = yaml.safe_load(cfg_path.read_text())["data"]["simulation"]
+    expected, true_filter = simulate_from_spec(sim)
+    data = load_data(data_path)
+    assert torch.equal(data["states"], expected["states"])
+    params, _ = export_params(true_filter, tmp_path / "true_params.yaml", dt=0.1)
+    out_path = tmp_path / "est.npz"
+    main(
+        [
+            "filter",
+            "--params",
+            str(params),
+            "--input",
+            str(data_path),
+            "--output",
+            str(out_path),
+            "--batch-size",
+            "2",
+            "--quiet",
+        ]
+    )
+    with np.load(out_path) as est:
+        assert est["mean"].shape == (5, 12, 3)
+        assert est["cov"].shape == (5, 12, 3, 3)
+        assert est["log_likelihood"].shape == (5, 12)
+        mean, ll = est["mean"], est["log_likelihood"]
+    ref = true_filter(
+        data["controls"],
+        {"camera": data["meas_camera"]},
+        data["initial_mean"],
+        data["initial_cov"],
+        0.1,
+        {"camera": data["mask_camera"]},
+    )
+    np.testing.assert_allclose(mean, ref.mean.detach().numpy(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ll, ref.log_likelihood.detach().numpy(), rtol=0, atol=1e-10)
+
+
+def test_filter_refuses_a_dt_mismatch(tmp_path):
+    cfg_path = small_config(tmp_path)
+    data_path = tmp_path / "data.npz"
+    main(
+        ["simulate", "--config", str(cfg_path), "--output", str(data_path), "--num-sequences", "2"]
+    )
+    sim = yaml.safe_load(cfg_path.read_text())["data"]["simulation"]
+    _, true_filter = simulate_from_spec(sim)
+    params, _ = export_params(true_filter, tmp_path / "p.yaml", dt=0.05)
+    with pytest.raises(SystemExit, match="the params were learned at dt = 0.05"):
+        main(
+            [
+                "filter",
+                "--params",
+                str(params),
+                "--input",
+                str(data_path),
+                "--output",
+                str(tmp_path / "e.npz"),
+                "--quiet",
+            ]
+        )
+
+
+def test_console_script_is_installed():
+    script = Path(sys.executable).parent / "torchekf"
+    out = subprocess.run([str(script), "--help"], capture_output=True, text=True, check=True)
+    for command in ("simulate", "filter", "export"):
+        assert command in out.stdout

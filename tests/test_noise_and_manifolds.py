@@ -1,0 +1,103 @@
+"""Covariance modules (PD by construction, values, errors) and the vector space maps."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchekf.manifolds import VectorSpace, wrap_angle
+from torchekf.noise import DiagonalCovariance, FullCovariance, covariance_from_spec
+
+
+def test_diagonal_covariance_values_and_gradients():
+    cov = DiagonalCovariance([0.1, 2.0, 3.0], min_std=1e-3)
+    torch.testing.assert_close(cov.std(), torch.tensor([0.1, 2.0, 3.0]))
+    torch.testing.assert_close(cov.matrix(), torch.diag(torch.tensor([0.01, 4.0, 9.0])))
+    cov.matrix().trace().backward()
+    # d(σ²)/ds = 2σ·(σ − σ_min)
+    torch.testing.assert_close(
+        cov.log_std.grad, 2 * torch.tensor([0.1, 2.0, 3.0]) * (torch.tensor([0.1, 2.0, 3.0]) - 1e-3)
+    )
+    with torch.no_grad():
+        cov.log_std.fill_(-1e3)  # the floor keeps it positive definite
+    assert (torch.linalg.eigvalsh(cov.matrix()) >= 1e-6 - 1e-18).all()
+
+
+def test_full_covariance_round_trip_and_pd_by_construction():
+    a = torch.tensor([[2.0, 0.3, 0.1], [0.3, 1.0, -0.2], [0.1, -0.2, 0.5]])
+    cov = FullCovariance(a)
+    torch.testing.assert_close(cov.matrix(), a)
+    torch.testing.assert_close(cov.std(), a.diagonal().sqrt())
+    with torch.no_grad():
+        cov.lower.normal_()
+        cov.log_diag.normal_()
+    assert (torch.linalg.eigvalsh(cov.matrix()) > 0).all()
+    fixed = FullCovariance(a, learnable=False)
+    assert list(fixed.parameters()) == []
+
+
+def test_covariance_errors_name_the_problem():
+    with pytest.raises(ValueError, match="std must be > min_std"):
+        DiagonalCovariance([1.0, -1.0])
+    with pytest.raises(ValueError, match=r"std must have shape \(dim,\)"):
+        DiagonalCovariance([[1.0]])
+    with pytest.raises(
+        ValueError, match="must be positive definite, its smallest eigenvalue is -1"
+    ):
+        FullCovariance([[1.0, 0.0], [0.0, -1.0]])
+    with pytest.raises(ValueError, match="must be symmetric"):
+        FullCovariance([[1.0, 0.5], [0.0, 1.0]])
+    with pytest.raises(ValueError, match="std must be finite"):
+        DiagonalCovariance([1.0, math.nan])
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['sigma'\] in Q"):
+        covariance_from_spec({"sigma": [1.0]}, 1, "Q")
+    with pytest.raises(ValueError, match="Q has dimension 2, expected 3"):
+        covariance_from_spec({"std": [1.0, 1.0]}, 3, "Q")
+
+
+def test_covariance_from_spec_kinds():
+    assert isinstance(covariance_from_spec({"std": [1.0, 2.0]}, 2, "R"), DiagonalCovariance)
+    full = covariance_from_spec({"matrix": [[1.0, 0.1], [0.1, 1.0]], "learnable": False}, 2, "R")
+    assert isinstance(full, FullCovariance) and not full.learnable
+    exported = {"type": "diagonal", "std": [1.0, 2.0], "matrix": [[1.0, 0.0], [0.0, 4.0]]}
+    torch.testing.assert_close(
+        covariance_from_spec(exported, 2, "R").std(), torch.tensor([1.0, 2.0])
+    )
+
+
+def test_wrap_angle_cases():
+    cases = {
+        3 * math.pi / 2: -math.pi / 2,
+        -math.pi: math.pi,
+        math.pi: math.pi,
+        math.radians(359.0): math.radians(-1.0),
+        0.0: 0.0,
+        7 * math.pi: math.pi,
+    }
+    for a, expected in cases.items():
+        assert wrap_angle(torch.tensor(a)).item() == pytest.approx(expected, abs=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+    st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+)
+def test_vector_space_retract_local_round_trip(x, y):
+    space = VectorSpace(3, angle_indices=(2,))
+    x = space.retract(torch.zeros(3), torch.tensor(x))
+    y = space.retract(torch.zeros(3), torch.tensor(y))
+    delta = space.local(x, y)
+    assert -math.pi < delta[2] <= math.pi
+    torch.testing.assert_close(space.retract(x, delta), y, rtol=0, atol=1e-10)
+
+
+def test_vector_space_errors():
+    with pytest.raises(ValueError, match="angle_indices entry 3 is outside"):
+        VectorSpace(3, (3,))
+    with pytest.raises(ValueError, match="dim must be a positive integer"):
+        VectorSpace(0)
