@@ -49,3 +49,26 @@ def camera_data(ekf, batch: int = 3, steps: int = 20, seed: int = 0):
     x0 = torch.zeros(batch, 3)
     x0[:, 2] = torch.rand(batch, generator=gen) * 6.0 - 3.0
     return simulate(ekf, controls, x0, torch.tensor([0.1, 0.1, 0.05]), 0.1, generator=gen)
+
+
+def central_difference(fn, x, eps=1e-6):
+    """∂fn/∂x by central differences over the last axis of x: ``(*out, n)``."""
+    cols = []
+    for i in range(x.shape[-1]):
+        e = torch.zeros_like(x)
+        e[..., i] = eps
+        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
+    return torch.stack(cols, -1)
+
+
+def run_camera(ekf, data, **kw):
+    """Run ``ekf`` on a camera data dict (npz format)."""
+    return ekf(
+        data["controls"],
+        {"camera": data["meas_camera"]},
+        data["initial_mean"],
+        data["initial_cov"],
+        float(data["dt"]),
+        {"camera": data["mask_camera"]},
+        **kw,
+    )

@@ -9,7 +9,8 @@ import pytest
 import torch
 from helpers import camera_extrinsic, camera_filter
 
-from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf, invert_transform
+from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
+from torchekf.lie import se3
 from torchekf.models import ObservationModel, PinholeDepthCamera, PinholeIntrinsics
 from torchekf.models.camera import project_with_depth
 
@@ -33,7 +34,7 @@ def test_extrinsic_from_urdf_by_hand_and_against_pytorch_kinematics():
     torch.testing.assert_close(rot[:, 2], torch.tensor([0.0, -math.cos(p), -math.sin(p)]))
     chain = pk.build_chain_from_urdf(EXAMPLE_URDF.read_text())
     pose = chain.forward_kinematics(torch.zeros(0, dtype=torch.float32))["camera_optical_link"]
-    reference = invert_transform(pose.get_matrix()[0].double())
+    reference = se3.inverse(pose.get_matrix()[0].double())
     torch.testing.assert_close(m, reference, rtol=0, atol=1e-6)  # pk builds in float32
     with pytest.raises(ValueError, match="sensor_link 'lidar' is not a link"):
         extrinsic_from_urdf(EXAMPLE_URDF, "base_link", "lidar")

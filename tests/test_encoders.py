@@ -8,20 +8,12 @@ import math
 
 import pytest
 import torch
+from helpers import central_difference
 from torch.func import functional_call, jacfwd, vmap
 
 from torchekf.models import DifferentialDrive
 from torchekf.models.base import MotionModel
 from torchekf.models.encoders import EncoderDifferentialDrive
-
-
-def central_difference(fn, x, eps=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = eps
-        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
-    return torch.stack(cols, -1)
 
 
 def ticks(num=6, seed=0):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import camera_data, camera_filter
+from helpers import run_camera as run
 
 from torchekf.filter import ExtendedKalmanFilter, predict, update
 from torchekf.manifolds import VectorSpace, wrap_angle
@@ -117,18 +118,6 @@ def naive_camera_ekf(ekf, controls, z, mask, x0, P0, dt):
         covs.append(P)
         lls.append(ll)
     return torch.stack(means), torch.stack(covs), torch.stack(lls)
-
-
-def run(ekf, data, **kw):
-    return ekf(
-        data["controls"],
-        {"camera": data["meas_camera"]},
-        data["initial_mean"],
-        data["initial_cov"],
-        float(data["dt"]),
-        {"camera": data["mask_camera"]},
-        **kw,
-    )
 
 
 # ---------------------------------------------------------------- exactness

@@ -7,22 +7,12 @@ import pytest
 import torch
 import yaml
 from helpers import camera_data, camera_filter
+from helpers import run_camera as run
 
 from torchekf.io import export_params, load_data, load_params, save_data
 from torchekf.spec import ConfigError, build_filter, filter_spec
 
 CONFIG = "configs/diffdrive_camera.yaml"
-
-
-def run(ekf, data):
-    return ekf(
-        data["controls"],
-        {"camera": data["meas_camera"]},
-        data["initial_mean"],
-        data["initial_cov"],
-        float(data["dt"]),
-        {"camera": data["mask_camera"]},
-    )
 
 
 def test_npz_round_trip_and_nan_means_missing(tmp_path):

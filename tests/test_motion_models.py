@@ -7,18 +7,10 @@ import math
 
 import pytest
 import torch
+from helpers import central_difference
 from torch.func import jacfwd, vmap
 
 from torchekf.models import Ackermann, DifferentialDrive
-
-
-def central_difference(fn, x, eps=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = eps
-        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
-    return torch.stack(cols, -1)
 
 
 def test_exact_quarter_circle_by_hand():

@@ -13,27 +13,11 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["invert_transform", "check_transform", "extrinsic_from_urdf", "EXAMPLE_URDF"]
+from torchekf.lie import se3
+
+__all__ = ["check_transform", "extrinsic_from_urdf", "EXAMPLE_URDF"]
 
 EXAMPLE_URDF = Path(__file__).parent / "data" / "diffdrive_camera.urdf"
-
-
-def invert_transform(transform: Tensor) -> Tensor:
-    """Inverse of rigid transforms [R t; 0 1] → [Rᵀ −Rᵀt; 0 1].
-
-    Args:
-        transform: ``(*B, 4, 4)``.
-
-    Returns:
-        ``(*B, 4, 4)``.
-    """
-    rot = transform[..., :3, :3]
-    trans = transform[..., :3, 3:]
-    rot_t = rot.mT
-    top = torch.cat((rot_t, -rot_t @ trans), -1)
-    bottom = transform.new_zeros(transform.shape[:-2] + (1, 4))
-    bottom[..., 0, 3] = 1.0
-    return torch.cat((top, bottom), -2)
 
 
 def check_transform(value, name: str) -> Tensor:
@@ -120,4 +104,4 @@ def extrinsic_from_urdf(
         rpy = origin.rpy if origin is not None else None
         pose = _origin_matrix(xyz, rpy, dtype) @ pose
         link = joint.parent
-    return invert_transform(pose)
+    return se3.inverse(pose)

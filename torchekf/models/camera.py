@@ -22,7 +22,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from torchekf.extrinsics import check_transform, invert_transform
+from torchekf.extrinsics import check_transform
+from torchekf.lie import se3
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import ObservationModel
 from torchekf.models.diffdrive import PLANAR_POSE
@@ -278,7 +279,7 @@ class PinholeDepthCamera(ObservationModel):
         y = (v - cy) * depth / fy
         x = (u - cx) * depth / fx - s * y / fx
         p_c = torch.stack((x, y, depth), -1)
-        inv = invert_transform(self.extrinsic)
+        inv = se3.inverse(self.extrinsic)
         p_r = p_c @ inv[:3, :3].T + inv[:3, 3]
         rot = yaw_rotation(state[..., 2])[..., None, :, :]
         trans = torch.cat((state[..., :2], torch.zeros_like(state[..., :1])), -1)[..., None, :]

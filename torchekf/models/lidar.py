@@ -35,7 +35,8 @@ import math
 import torch
 from torch import Tensor
 
-from torchekf.extrinsics import check_transform, invert_transform
+from torchekf.extrinsics import check_transform
+from torchekf.lie import se3
 from torchekf.manifolds import VectorSpace, wrap_angle
 from torchekf.models.base import ObservationModel
 from torchekf.models.camera import yaw_rotation
@@ -201,7 +202,7 @@ class _Lidar(ObservationModel):
         points = torch.stack(
             (flat * torch.cos(azimuth), flat * torch.sin(azimuth), r * torch.sin(elevation)), -1
         )
-        inv = invert_transform(self.extrinsic)
+        inv = se3.inverse(self.extrinsic)
         p_r = points @ inv[:3, :3].T + inv[:3, 3]
         rot = yaw_rotation(state[..., 2])[..., None, :, :]
         trans = torch.cat((state[..., :2], torch.zeros_like(state[..., :1])), -1)[..., None, :]
