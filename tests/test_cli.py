@@ -12,7 +12,7 @@ import torch
 import yaml
 
 from torchekf.cli import main
-from torchekf.io import export_params, load_data
+from torchekf.io import export_params, load_data, load_params
 from torchekf.sim import simulate_from_spec
 
 CONFIG = Path("configs/diffdrive_camera.yaml")
@@ -29,12 +29,26 @@ def small_config(tmp_path: Path) -> Path:
 def test_simulate_then_filter_matches_the_library(tmp_path):
     cfg_path = small_config(tmp_path)
     data_path = tmp_path / "data.npz"
-    main(["simulate", "--config", str(cfg_path), "--output", str(data_path)])
+    params = tmp_path / "true_params.yaml"
+    main(
+        [
+            "simulate",
+            "--config",
+            str(cfg_path),
+            "--output",
+            str(data_path),
+            "--params-output",
+            str(params),
+        ]
+    )
     sim = yaml.safe_load(cfg_path.read_text())["data"]["simulation"]
     expected, true_filter = simulate_from_spec(sim)
     data = load_data(data_path)
     assert torch.equal(data["states"], expected["states"])
-    params, _ = export_params(true_filter, tmp_path / "true_params.yaml", dt=0.1)
+    written, dt = load_params(params)
+    assert dt == 0.1
+    for key, value in true_filter.state_dict().items():
+        assert torch.equal(written.state_dict()[key], value), key
     out_path = tmp_path / "est.npz"
     main(
         [

@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from torchekf.io import load_params, save_data
+from torchekf.io import export_params, load_params, save_data
 from torchekf.sim import simulate_from_spec
 from training.cli import cli_main
 
@@ -97,7 +97,7 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
     cfg = yaml.safe_load(Path("configs/linear_cv.yaml").read_text())
     sim = cfg["data"]["simulation"]
     sim.update(num_sequences=24, num_steps=50)
-    train, _ = simulate_from_spec(sim)
+    train, true_filter = simulate_from_spec(sim)
     val, _ = simulate_from_spec(sim, seed=sim["seed"] + 1, num_sequences=8)
     save_data(tmp_path / "train.npz", train)
     save_data(tmp_path / "val.npz", val)
@@ -106,14 +106,22 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
     a_path = tmp_path / "a.yaml"
     a_path.write_text(yaml.safe_dump(cfg))
     del cfg["data"]["simulation"], cfg["data"]["num_val_sequences"]
-    cfg["data"].update(path=str(tmp_path / "train.npz"), val_path=str(tmp_path / "val.npz"))
+    export_params(true_filter, tmp_path / "true.yaml", dt=0.1)
+    cfg["data"].update(
+        path=str(tmp_path / "train.npz"),
+        val_path=str(tmp_path / "val.npz"),
+        reference_params=str(tmp_path / "true.yaml"),
+    )
     b_path = tmp_path / "b.yaml"
     b_path.write_text(yaml.safe_dump(cfg))
-    a = fit(a_path, tmp_path / "a").model.summary["learned"]
-    b = fit(b_path, tmp_path / "b").model.summary["learned"]
-    for key in a:
-        assert a[key] == pytest.approx(b[key], rel=1e-9), key
-    assert a["Q.std[px]"] != pytest.approx(0.15)  # it did learn
+    a = fit(a_path, tmp_path / "a").model.summary
+    b = fit(b_path, tmp_path / "b").model.summary
+    for key in a["learned"]:
+        assert a["learned"][key] == pytest.approx(b["learned"][key], rel=1e-9), key
+    assert a["learned"]["Q.std[px]"] != pytest.approx(0.15)  # it did learn
+    # The reference filter (here: the truth) is reported and evaluated like the simulator's.
+    assert b["true"] == pytest.approx(a["true"], rel=1e-12)
+    assert b["held_out_true_params"] == pytest.approx(a["held_out_true_params"], rel=1e-9)
 
 
 def test_state_losses_and_adam_run(tmp_path):

@@ -32,19 +32,22 @@ def _simulation_section(config: dict, path: Path) -> dict:
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
-    from torchekf.io import save_data
+    from torchekf.io import export_params, save_data
     from torchekf.sim import simulate_from_spec
 
     path = Path(args.config)
     config = yaml.safe_load(path.read_text())
     sim = _simulation_section(config, path)
     torch.set_default_dtype(torch.float64)
-    data, _ = simulate_from_spec(
+    data, true_filter = simulate_from_spec(
         sim, seed=args.seed, num_sequences=args.num_sequences, base_dir=path.parent
     )
     save_data(args.output, data)
     shapes = ", ".join(f"{k} {tuple(v.shape)}" for k, v in data.items())
     print(f"wrote {args.output}: {shapes}")
+    if args.params_output:
+        paths = export_params(true_filter, args.params_output, float(data["dt"]))
+        print(f"wrote the generating (true) filter to {paths[0]} and {paths[1]}")
 
 
 def cmd_filter(args: argparse.Namespace) -> None:
@@ -125,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--output", required=True, help="npz file to write")
     sim.add_argument("--seed", type=int, default=None, help="override the simulation seed")
     sim.add_argument("--num-sequences", type=int, default=None, help="override num_sequences")
+    sim.add_argument(
+        "--params-output", default=None, help="also export the true filter's params (.yaml)"
+    )
     sim.set_defaults(func=cmd_simulate)
 
     flt = sub.add_parser("filter", help="CPU batch inference over every sequence of an npz file")

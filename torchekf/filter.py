@@ -95,6 +95,7 @@ def predict(
     _check_shape("mean", mean, (mean.shape[0], n), "B, n")
     _check_shape("cov", cov, (mean.shape[0], d, d), "B, d, d")
     nxt, jac = motion.jacobian(mean, control, dt)
+    nxt = motion.state_space.normalize(nxt)
     return nxt, symmetrize(jac @ cov @ jac.mT + process_cov)
 
 
@@ -196,7 +197,7 @@ def update(
     w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
     delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
     new_cov = w_t.mT @ w_t
-    new_mean = model.state_space.retract(mean, delta)
+    new_mean = model.state_space.normalize(model.state_space.retract(mean, delta))
 
     blocks = weight.sum(-1)
     nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)

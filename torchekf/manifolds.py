@@ -60,6 +60,14 @@ class Manifold(ABC):
     def spec(self) -> dict:
         """A plain-data description of the space (for export)."""
 
+    def normalize(self, x: Tensor) -> Tensor:
+        """Project a point that drifted numerically back onto the manifold (identity here).
+
+        The filter applies it to every new mean, so group states (rotations) stay valid
+        over long float32 runs. Args: x ``(*B, dim)``. Returns ``(*B, dim)``.
+        """
+        return x
+
 
 class VectorSpace(Manifold):
     """ℝⁿ in which the components ``angle_indices`` are angles wrapped to (−π, π].

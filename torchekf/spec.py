@@ -43,10 +43,14 @@ from torchekf.models import (
     ObservationModel,
     PinholeDepthCamera,
     PinholeIntrinsics,
+    PoseKinematics,
+    QuaternionKinematics,
     RangeAzimuthElevationLidar,
     RangeAzimuthLidar,
     RangeBearingSensor,
     RangeSensor,
+    RotationKinematics,
+    SE3Odometry,
 )
 from torchekf.noise import covariance_from_spec
 
@@ -167,6 +171,10 @@ MOTION_MODELS: dict[str, type] = {
     "LinearMotion": LinearMotion,
     "ConstantVelocity": ConstantVelocity,
     "EncoderDifferentialDrive": EncoderDifferentialDrive,
+    "RotationKinematics": RotationKinematics,
+    "QuaternionKinematics": QuaternionKinematics,
+    "PoseKinematics": PoseKinematics,
+    "SE3Odometry": SE3Odometry,
 }
 OBSERVATION_MODELS: dict[str, type] = {
     "PinholeDepthCamera": PinholeDepthCamera,

@@ -8,7 +8,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from torchekf.io import load_data
+from torchekf.io import load_data, load_params
 from torchekf.sim import simulate_from_spec
 from torchekf.spec import ConfigError
 
@@ -56,6 +56,10 @@ class EKFDataModule(L.LightningDataModule):
         val_fraction: fraction of ``path``'s sequences held out when no ``val_path``.
         batch_size: sequences per batch; None = all (full batch, as L-BFGS wants).
         dtype: ``float64`` (default) or ``float32``.
+        reference_params: exported params YAML of a reference filter (e.g. your
+            hand-tuned one, or the truth of a synthetic data set) shown beside the learned
+            values and evaluated on the held-out set; with ``simulation`` the true filter
+            is the reference.
     """
 
     def __init__(
@@ -67,6 +71,7 @@ class EKFDataModule(L.LightningDataModule):
         val_fraction: float = 0.2,
         batch_size: int | None = None,
         dtype: str = "float64",
+        reference_params: str | None = None,
     ) -> None:
         super().__init__()
         if (simulation is None) == (path is None):
@@ -85,6 +90,7 @@ class EKFDataModule(L.LightningDataModule):
         self.val_fraction = float(val_fraction)
         self.batch_size = batch_size
         self.dtype = DTYPES[dtype]
+        self.reference_params = reference_params
         self.true_filter = None
         self.train_data: dict[str, torch.Tensor] | None = None
         self.val_data: dict[str, torch.Tensor] | None = None
@@ -116,6 +122,8 @@ class EKFDataModule(L.LightningDataModule):
                     index = torch.arange(count)
                     self.train_data = _split(data, index[: count - num_val])
                     self.val_data = _split(data, index[count - num_val :])
+            if self.reference_params is not None:
+                self.true_filter, _ = load_params(self.reference_params, dtype=self.dtype)
         finally:
             torch.set_default_dtype(previous)
 

@@ -13,6 +13,12 @@ from torchekf.models.encoders import EncoderDifferentialDrive
 from torchekf.models.lidar import RangeAzimuthElevationLidar, RangeAzimuthLidar
 from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObservation
 from torchekf.models.range_bearing import BearingSensor, RangeBearingSensor, RangeSensor
+from torchekf.models.rigid_body import (
+    PoseKinematics,
+    QuaternionKinematics,
+    RotationKinematics,
+    SE3Odometry,
+)
 
 __all__ = [
     "Ackermann",
@@ -28,8 +34,12 @@ __all__ = [
     "ObservationModel",
     "PinholeDepthCamera",
     "PinholeIntrinsics",
+    "PoseKinematics",
+    "QuaternionKinematics",
     "RangeAzimuthElevationLidar",
     "RangeAzimuthLidar",
     "RangeBearingSensor",
     "RangeSensor",
+    "RotationKinematics",
+    "SE3Odometry",
 ]
