@@ -37,6 +37,7 @@ from torchekf.models import (
     ConstantVelocity,
     DifferentialDrive,
     EncoderDifferentialDrive,
+    LandmarkPositionSensor,
     LinearMotion,
     LinearObservation,
     MotionModel,
@@ -44,13 +45,16 @@ from torchekf.models import (
     PinholeDepthCamera,
     PinholeIntrinsics,
     PoseKinematics,
+    PositionSensor,
     QuaternionKinematics,
+    RadialPinholeCamera,
     RangeAzimuthElevationLidar,
     RangeAzimuthLidar,
     RangeBearingSensor,
     RangeSensor,
     RotationKinematics,
     SE3Odometry,
+    StereoCamera,
 )
 from torchekf.noise import covariance_from_spec
 
@@ -184,6 +188,10 @@ OBSERVATION_MODELS: dict[str, type] = {
     "RangeBearingSensor": RangeBearingSensor,
     "RangeAzimuthLidar": RangeAzimuthLidar,
     "RangeAzimuthElevationLidar": RangeAzimuthElevationLidar,
+    "PositionSensor": PositionSensor,
+    "LandmarkPositionSensor": LandmarkPositionSensor,
+    "StereoCamera": StereoCamera,
+    "RadialPinholeCamera": RadialPinholeCamera,
 }
 
 

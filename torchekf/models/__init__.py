@@ -9,9 +9,11 @@ from torchekf.models.base import (
 )
 from torchekf.models.camera import PinholeDepthCamera, PinholeIntrinsics
 from torchekf.models.diffdrive import DifferentialDrive
+from torchekf.models.distortion import RadialPinholeCamera
 from torchekf.models.encoders import EncoderDifferentialDrive
 from torchekf.models.lidar import RangeAzimuthElevationLidar, RangeAzimuthLidar
 from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObservation
+from torchekf.models.pose_sensors import LandmarkPositionSensor, PositionSensor
 from torchekf.models.range_bearing import BearingSensor, RangeBearingSensor, RangeSensor
 from torchekf.models.rigid_body import (
     PoseKinematics,
@@ -19,6 +21,7 @@ from torchekf.models.rigid_body import (
     RotationKinematics,
     SE3Odometry,
 )
+from torchekf.models.stereo import StereoCamera
 
 __all__ = [
     "Ackermann",
@@ -28,6 +31,7 @@ __all__ = [
     "EncoderDifferentialDrive",
     "FunctionMotionModel",
     "FunctionObservationModel",
+    "LandmarkPositionSensor",
     "LinearMotion",
     "LinearObservation",
     "MotionModel",
@@ -35,11 +39,14 @@ __all__ = [
     "PinholeDepthCamera",
     "PinholeIntrinsics",
     "PoseKinematics",
+    "PositionSensor",
     "QuaternionKinematics",
+    "RadialPinholeCamera",
     "RangeAzimuthElevationLidar",
     "RangeAzimuthLidar",
     "RangeBearingSensor",
     "RangeSensor",
     "RotationKinematics",
     "SE3Odometry",
+    "StereoCamera",
 ]
