@@ -37,7 +37,7 @@ def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
         if hasattr(model, "intrinsics"):
             for key, value in model.intrinsics.spec().items():
                 out[f"{sensor}.{key}"] = value
-    for attr in ("wheelbase", "axle_length"):
+    for attr in ("wheelbase", "wheel_diameter", "axle_length"):
         value = getattr(ekf.motion, attr, None)
         if value is not None:
             out[f"motion.{attr}"] = float(value)

@@ -66,7 +66,7 @@ class Ackermann(MotionModel):
     def spec(self) -> dict:
         return {
             "class": "Ackermann",
-            "wheelbase": float(self.wheelbase),
+            "wheelbase": float(self.wheelbase.detach()),
             "integration": self.integration,
             "learn_wheelbase": self.learn_wheelbase,
         }

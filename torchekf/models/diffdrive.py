@@ -184,6 +184,6 @@ class DifferentialDrive(MotionModel):
             "control": self.control,
         }
         if self.axle_length is not None:
-            out["axle_length"] = float(self.axle_length)
+            out["axle_length"] = float(self.axle_length.detach())
             out["learn_axle_length"] = self.learn_axle_length
         return out
