@@ -166,3 +166,34 @@ def test_export_command_from_checkpoint_reproduces_learned_filter(tmp_path):
     assert dt == 0.1
     for key, value in cli.model.ekf.state_dict().items():
         assert torch.equal(ekf.state_dict()[key], value), key
+
+
+def test_num_threads_option(tmp_path):
+    previous = torch.get_num_threads()
+    try:
+        fit(
+            Path("configs/linear_cv.yaml"),
+            tmp_path,
+            "--trainer.fast_dev_run",
+            "true",
+            "--data.simulation.num_sequences",
+            "2",
+            "--data.simulation.num_steps",
+            "3",
+            "--data.num_val_sequences",
+            "1",
+            "--model.num_threads",
+            "1",
+        )
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(previous)
+    with pytest.raises(ValueError, match="num_threads must be >= 1"):
+        fit(
+            Path("configs/linear_cv.yaml"),
+            tmp_path,
+            "--trainer.fast_dev_run",
+            "true",
+            "--model.num_threads",
+            "0",
+        )

@@ -71,6 +71,9 @@ class EKFLearner(L.LightningModule):
         export_path: where the learned params (``.yaml`` + ``.safetensors``) are written
             at the end of fitting; None to skip.
         dtype: ``float64`` (default) or ``float32``.
+        num_threads: torch intra-op threads for the run (None: torch's default). Use 1
+            when several jobs share the cores: oversubscribed threads slow the filter's
+            many small ops several-fold.
     """
 
     def __init__(
@@ -80,8 +83,11 @@ class EKFLearner(L.LightningModule):
         optimizer: dict[str, Any] | None = None,
         export_path: str | None = "learned_params.yaml",
         dtype: str = "float64",
+        num_threads: int | None = None,
     ) -> None:
         super().__init__()
+        if num_threads is not None and num_threads < 1:
+            raise ConfigError(f"num_threads must be >= 1 or null, got {num_threads}")
         if loss not in LOSSES:
             raise ConfigError(f"loss must be one of {LOSSES}, got {loss!r}")
         if dtype not in DTYPES:
@@ -101,8 +107,13 @@ class EKFLearner(L.LightningModule):
         if not any(p.requires_grad for p in self.ekf.parameters()):
             raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
         self.initial_values = parameter_values(self.ekf)
+        self.num_threads = num_threads
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
+
+    def setup(self, stage: str) -> None:
+        if self.num_threads is not None:
+            torch.set_num_threads(self.num_threads)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> FilterResult:
         return run_filter(self.ekf, batch)
