@@ -32,6 +32,7 @@ import torch
 from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter, check_dt
 from torchekf.models import (
+    IMU,
     Ackermann,
     BearingSensor,
     ConstantVelocity,
@@ -46,12 +47,14 @@ from torchekf.models import (
     PinholeIntrinsics,
     PoseKinematics,
     PositionSensor,
+    QuadrotorDynamics,
     QuaternionKinematics,
     RadialPinholeCamera,
     RangeAzimuthElevationLidar,
     RangeAzimuthLidar,
     RangeBearingSensor,
     RangeSensor,
+    RigidBodyDynamics,
     RotationKinematics,
     SE3Odometry,
     StereoCamera,
@@ -179,6 +182,8 @@ MOTION_MODELS: dict[str, type] = {
     "QuaternionKinematics": QuaternionKinematics,
     "PoseKinematics": PoseKinematics,
     "SE3Odometry": SE3Odometry,
+    "QuadrotorDynamics": QuadrotorDynamics,
+    "RigidBodyDynamics": RigidBodyDynamics,
 }
 OBSERVATION_MODELS: dict[str, type] = {
     "PinholeDepthCamera": PinholeDepthCamera,
@@ -192,6 +197,7 @@ OBSERVATION_MODELS: dict[str, type] = {
     "LandmarkPositionSensor": LandmarkPositionSensor,
     "StereoCamera": StereoCamera,
     "RadialPinholeCamera": RadialPinholeCamera,
+    "IMU": IMU,
 }
 
 

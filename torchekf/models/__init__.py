@@ -11,9 +11,12 @@ from torchekf.models.camera import PinholeDepthCamera, PinholeIntrinsics
 from torchekf.models.diffdrive import DifferentialDrive
 from torchekf.models.distortion import RadialPinholeCamera
 from torchekf.models.encoders import EncoderDifferentialDrive
+from torchekf.models.imu import IMU
 from torchekf.models.lidar import RangeAzimuthElevationLidar, RangeAzimuthLidar
 from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObservation
+from torchekf.models.pose_dynamics import RigidBodyDynamics
 from torchekf.models.pose_sensors import LandmarkPositionSensor, PositionSensor
+from torchekf.models.quadrotor import QuadrotorDynamics
 from torchekf.models.range_bearing import BearingSensor, RangeBearingSensor, RangeSensor
 from torchekf.models.rigid_body import (
     PoseKinematics,
@@ -31,6 +34,7 @@ __all__ = [
     "EncoderDifferentialDrive",
     "FunctionMotionModel",
     "FunctionObservationModel",
+    "IMU",
     "LandmarkPositionSensor",
     "LinearMotion",
     "LinearObservation",
@@ -40,12 +44,14 @@ __all__ = [
     "PinholeIntrinsics",
     "PoseKinematics",
     "PositionSensor",
+    "QuadrotorDynamics",
     "QuaternionKinematics",
     "RadialPinholeCamera",
     "RangeAzimuthElevationLidar",
     "RangeAzimuthLidar",
     "RangeBearingSensor",
     "RangeSensor",
+    "RigidBodyDynamics",
     "RotationKinematics",
     "SE3Odometry",
     "StereoCamera",

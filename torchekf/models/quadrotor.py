@@ -1,0 +1,257 @@
+"""Quadrotor dynamics (lecture "Quadrotor Dynamics Model"), world-frame p and v.
+
+State x = (p, R, v, ω) in ``ProductSpace([("p", ℝ³), ("R", SO3Space()), ("v", ℝ³),
+("omega", ℝ³)])`` (18 entries: p, R row-major, v, ω; tangent 12: δp, δφ, δv, δω) with
+world-frame position p and velocity v (z-up world), body-to-world rotation R and body
+angular rate ω. Control u = (ρ, τ) (4 entries): collective thrust ρ (N, along the body
+z axis) and body torque τ ∈ ℝ³ (N·m). Continuous dynamics with mass m, gravity g and
+inertia J:
+
+    ṗ = v,    v̇ = −g e₃ + (ρ / m) R e₃,    Ṙ = R ω^,    J ω̇ = −ω × Jω + τ.
+
+(The lecture writes v in the body frame, ṗ = R v, m v̇ = −ω × m v + ρ e₃ − m g Rᵀ e₃;
+with v_world = R v_body the two are the same system.)
+
+Discretisation over a step τ_s (zero-order hold: R, ω, ρ, τ held at their values at the
+start of the step — explicit, so one step of the analytic Jacobian is exact):
+
+    a  = −g e₃ + (ρ / m) R e₃
+    p⁺ = p + τ_s v + ½ τ_s² a        (exact for the constant a of the step)
+    v⁺ = v + τ_s a
+    R⁺ = R exp(τ_s ω^)                (exact for the constant ω of the step)
+    ω⁺ = ω + τ_s J⁻¹(τ − ω × Jω)     (explicit Euler)
+
+so a free fall (ρ = 0) from rest gives p_z(t) = p_z(0) − g t²/2 exactly at every step.
+
+Jacobian (right perturbation on R, additive on p, v, ω; :meth:`QuadrotorDynamics.jacobian`
+is analytic and equals the generic autodiff path of :class:`MotionModel`). With
+c = ρ / m and R exp(δφ^) e₃ ≈ R e₃ − R e₃^ δφ:
+
+    ∂p⁺/∂(δp, δφ, δv) = (I, −½ τ_s² c R e₃^, τ_s I)
+    ∂v⁺/∂(δφ, δv)     = (−τ_s c R e₃^, I)
+    ∂φ⁺/∂(δφ, δω)     = (exp(−τ_s ω^), τ_s J_r(τ_s ω))
+    ∂ω⁺/∂δω           = I − τ_s J⁻¹(ω^ J − (Jω)^)
+
+and the control Jacobian G = ∂x⁺/∂u: ∂p⁺/∂ρ = ½ τ_s² R e₃ / m, ∂v⁺/∂ρ = τ_s R e₃ / m,
+∂ω⁺/∂τ = τ_s J⁻¹ (R does not depend on u).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from torchekf.lie import so3
+from torchekf.lie_spaces import ProductSpace, SO3Space
+from torchekf.manifolds import VectorSpace
+from torchekf.models.base import MotionModel
+
+__all__ = ["QuadrotorDynamics", "quadrotor_state_space"]
+
+QUADROTOR_TANGENT_NAMES = (
+    "p_x",
+    "p_y",
+    "p_z",
+    "phi_x",
+    "phi_y",
+    "phi_z",
+    "v_x",
+    "v_y",
+    "v_z",
+    "omega_x",
+    "omega_y",
+    "omega_z",
+)
+
+
+def quadrotor_state_space() -> ProductSpace:
+    """``ProductSpace([("p", ℝ³), ("R", SO3Space()), ("v", ℝ³), ("omega", ℝ³)])``."""
+    return ProductSpace(
+        [("p", VectorSpace(3)), ("R", SO3Space()), ("v", VectorSpace(3)), ("omega", VectorSpace(3))]
+    )
+
+
+def positive_scalar(value, name: str) -> Tensor:
+    t = torch.as_tensor(value, dtype=torch.get_default_dtype())
+    if t.ndim != 0 or not torch.isfinite(t) or t <= 0:
+        raise ValueError(f"{name} must be a finite positive scalar, got {value!r}")
+    return t.clone()
+
+
+def inertia_tensor(value) -> Tensor:
+    """A moment of inertia as its diagonal ``(3,)`` or a full SPD ``(3, 3)`` tensor."""
+    t = torch.as_tensor(value, dtype=torch.get_default_dtype())
+    if t.shape == (3,):
+        if not (torch.isfinite(t).all() and (t > 0).all()):
+            raise ValueError(f"a diagonal inertia must be finite and positive, got {t.tolist()}")
+        return t.clone()
+    if t.shape == (3, 3):
+        if not torch.isfinite(t).all() or not torch.allclose(t, t.mT):
+            raise ValueError("a full inertia must be a finite symmetric (3, 3) matrix")
+        if torch.linalg.eigvalsh(t).min() <= 0:
+            raise ValueError("a full inertia must be positive definite")
+        return t.clone()
+    raise ValueError(f"inertia must have shape (3,) or (3, 3), got {tuple(t.shape)}")
+
+
+class _MassInertia(nn.Module):
+    """Mass m and inertia J, optionally learnable (stored as log m and log diag J)."""
+
+    def _set_mass_inertia(self, mass, inertia, learn_mass: bool, learn_inertia: bool) -> None:
+        self.learn_mass = bool(learn_mass)
+        self.learn_inertia = bool(learn_inertia)
+        log_m = torch.log(positive_scalar(mass, "mass"))
+        if self.learn_mass:
+            self.log_mass = nn.Parameter(log_m)
+        else:
+            self.register_buffer("log_mass", log_m)
+        J = inertia_tensor(inertia)
+        self.diagonal_inertia = J.ndim == 1
+        if self.diagonal_inertia:
+            if self.learn_inertia:
+                self.log_inertia = nn.Parameter(torch.log(J))
+            else:
+                self.register_buffer("log_inertia", torch.log(J))
+        else:
+            if self.learn_inertia:
+                raise ValueError("learn_inertia needs a diagonal inertia (3,)")
+            self.register_buffer("full_inertia", J)
+
+    @property
+    def mass(self) -> Tensor:
+        """m (scalar)."""
+        return torch.exp(self.log_mass)
+
+    @property
+    def inertia(self) -> Tensor:
+        """J ``(3, 3)``."""
+        if self.diagonal_inertia:
+            return torch.diag_embed(torch.exp(self.log_inertia))
+        return self.full_inertia
+
+    def inertia_inverse(self) -> Tensor:
+        """J⁻¹ ``(3, 3)``."""
+        if self.diagonal_inertia:
+            return torch.diag_embed(torch.exp(-self.log_inertia))
+        return torch.linalg.inv(self.full_inertia)
+
+    def _inertia_spec(self) -> list:
+        if self.diagonal_inertia:
+            return torch.exp(self.log_inertia).tolist()
+        return self.full_inertia.tolist()
+
+
+def _check(t: Tensor, size: int, name: str, what: str) -> None:
+    if not isinstance(t, Tensor) or t.shape[-1:] != (size,):
+        shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+        raise ValueError(f"{name} must have shape (*B, {size}) ({what}), got {shape}")
+
+
+class QuadrotorDynamics(_MassInertia, MotionModel):
+    """Quadrotor rigid-body dynamics with thrust and torque inputs (module docstring).
+
+    Args:
+        mass: m > 0 (kg).
+        inertia: J as its diagonal ``(3,)`` or a full SPD ``(3, 3)`` (kg·m²).
+        gravity: g (m/s², default 9.81), acting along −e₃ of the z-up world.
+        learn_mass: make m learnable (stored as ``log_mass``).
+        learn_inertia: make diag J learnable (stored as ``log_inertia``; diagonal J only).
+
+    State ``(*B, 18)`` = (p, R row-major, v, ω); control ``(*B, 4)`` = (ρ, τ).
+    """
+
+    def __init__(
+        self,
+        mass: float = 1.0,
+        inertia=(0.01, 0.01, 0.02),
+        gravity: float = 9.81,
+        learn_mass: bool = False,
+        learn_inertia: bool = False,
+    ) -> None:
+        super().__init__()
+        self.state_space = quadrotor_state_space()
+        self.control_dim = 4
+        self.tangent_names = QUADROTOR_TANGENT_NAMES
+        self.position_indices = (0, 1, 2)
+        self.gravity = float(positive_scalar(gravity, "gravity"))
+        self._set_mass_inertia(mass, inertia, learn_mass, learn_inertia)
+
+    def _parts(self, state: Tensor, control: Tensor):
+        _check(state, 18, "state", "(p, R row-major, v, ω)")
+        _check(control, 4, "control", "(thrust ρ, torque τ)")
+        batch = torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
+        state = state.expand(*batch, 18)
+        control = control.expand(*batch, 4)
+        p, r, v, w = state[..., :3], state[..., 3:12], state[..., 12:15], state[..., 15:18]
+        R = r.reshape(*batch, 3, 3)
+        return batch, p, R, v, w, control[..., 0], control[..., 1:]
+
+    def _accel(self, R: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
+        """(a (*B, 3), thrust direction R e₃ (*B, 3))."""
+        z_body = R[..., :, 2]
+        a = (rho / self.mass)[..., None] * z_body
+        a = a - self.gravity * torch.tensor([0.0, 0.0, 1.0], dtype=a.dtype, device=a.device)
+        return a, z_body
+
+    def _angular_accel(self, w: Tensor, torque: Tensor) -> Tensor:
+        J = self.inertia.to(w.dtype)
+        Jw = (J @ w[..., None])[..., 0]
+        rhs = torque - torch.linalg.cross(w, Jw)
+        return (self.inertia_inverse().to(w.dtype) @ rhs[..., None])[..., 0]
+
+    def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
+        """x⁺. Args: state ``(*B, 18)``, control ``(*B, 4)``, dt τ_s. Returns ``(*B, 18)``."""
+        batch, p, R, v, w, rho, torque = self._parts(state, control)
+        a, _ = self._accel(R, rho)
+        p_next = p + dt * v + 0.5 * dt * dt * a
+        v_next = v + dt * a
+        R_next = R @ so3.exp(dt * w)
+        w_next = w + dt * self._angular_accel(w, torque)
+        return torch.cat((p_next, R_next.reshape(*batch, 9), v_next, w_next), -1)
+
+    def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+        """``(x⁺ (*B, 18), F (*B, 12, 12))``, analytic (module docstring)."""
+        nxt = self.forward(state, control, dt)
+        batch, p, R, v, w, rho, torque = self._parts(state, control)
+        eye = torch.eye(3, dtype=state.dtype, device=state.device).expand(*batch, 3, 3)
+        c = (rho / self.mass)[..., None, None]
+        e3 = torch.tensor([0.0, 0.0, 1.0], dtype=state.dtype, device=state.device)
+        dadphi = -c * (R @ so3.hat(e3))
+        J = self.inertia.to(state.dtype)
+        Jw = (J @ w[..., None])[..., 0]
+        dcross = so3.hat(w) @ J - so3.hat(Jw)
+        F = state.new_zeros(*batch, 12, 12)
+        F[..., 0:3, 0:3] = eye
+        F[..., 0:3, 3:6] = 0.5 * dt * dt * dadphi
+        F[..., 0:3, 6:9] = dt * eye
+        F[..., 3:6, 3:6] = so3.exp(-dt * w)
+        F[..., 3:6, 9:12] = dt * so3.right_jacobian(dt * w)
+        F[..., 6:9, 3:6] = dt * dadphi
+        F[..., 6:9, 6:9] = eye
+        F[..., 9:12, 9:12] = eye - dt * self.inertia_inverse().to(state.dtype) @ dcross
+        return nxt, F
+
+    def control_jacobian(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
+        """G = ∂x⁺/∂u in the tangent at x⁺, shape ``(*B, 12, 4)``."""
+        batch, p, R, v, w, rho, torque = self._parts(state, control)
+        z_body = R[..., :, 2] / self.mass
+        G = state.new_zeros(*batch, 12, 4)
+        G[..., 0:3, 0] = 0.5 * dt * dt * z_body
+        G[..., 6:9, 0] = dt * z_body
+        Jinv = self.inertia_inverse().to(state.dtype)
+        G[..., 9:12, 1:4] = dt * Jinv.expand(*batch, 3, 3)
+        return G
+
+    def hover_thrust(self) -> Tensor:
+        """ρ = m g, the thrust that holds a level quadrotor at rest."""
+        return self.mass * self.gravity
+
+    def spec(self) -> dict:
+        return {
+            "class": type(self).__name__,
+            "mass": float(self.mass),
+            "inertia": self._inertia_spec(),
+            "gravity": self.gravity,
+            "learn_mass": self.learn_mass,
+            "learn_inertia": self.learn_inertia,
+        }
