@@ -133,7 +133,9 @@ class _MassInertia(nn.Module):
         """J⁻¹ ``(3, 3)``."""
         if self.diagonal_inertia:
             return torch.diag_embed(torch.exp(-self.log_inertia))
-        return torch.linalg.inv(self.full_inertia)
+        # J is symmetric positive definite (checked at construction): a Cholesky solve.
+        eye = torch.eye(3, dtype=self.full_inertia.dtype, device=self.full_inertia.device)
+        return torch.cholesky_solve(eye, torch.linalg.cholesky(self.full_inertia))
 
     def _inertia_spec(self) -> list:
         if self.diagonal_inertia:
