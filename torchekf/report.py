@@ -24,7 +24,7 @@ def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
 
     Returns:
         name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``,
-        ``motion.wheelbase``.
+        ``stereo.baseline`` (a stereo camera's baseline b in meters), ``motion.wheelbase``.
     """
     out: dict[str, float] = {}
     q_names = _names(ekf.motion, "tangent_names", ekf.tangent_dim)
@@ -37,6 +37,9 @@ def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
         if hasattr(model, "intrinsics"):
             for key, value in model.intrinsics.spec().items():
                 out[f"{sensor}.{key}"] = value
+        baseline = getattr(model, "baseline", None)
+        if isinstance(baseline, torch.Tensor) and baseline.numel() == 1:
+            out[f"{sensor}.baseline"] = float(baseline)
     for attr in ("wheelbase", "wheel_diameter", "axle_length"):
         value = getattr(ekf.motion, attr, None)
         if value is not None:

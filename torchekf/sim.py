@@ -6,8 +6,18 @@ For each sequence b and step t = 0..T−1 (the EKF time convention):
     z_{t,k} = h_k(x_t) ⊕ L_R η_{t,k},           η_{t,k} ~ N(0, I)
     mask_{t,k} = visible_k(x_t) and (t mod rate = 0)
 
-The filter's prior is x̂_{−1} = x_{−1} + σ₀ ⊙ ξ with P_{−1} = diag(σ₀²), so the prior is
+The filter's prior is x̂_{−1} = x_{−1} ⊕ σ₀ ⊙ ξ with P_{−1} = diag(σ₀²), so the prior is
 consistent with the truth. Missing measurements are NaN and masked.
+
+The true initial state x_{−1} of :func:`simulate_from_spec` is drawn in one of two forms:
+
+* ``initial_state: {low, high}`` — uniform in a box of *ambient* coordinates (n values
+  each); right for vector states and the planar (x, y, θ) models.
+* ``initial_state: {mean, spread}`` — x_{−1} = retract(mean, δ), δ ~ U(−spread, spread):
+  ``mean`` is one point of the state space (n ambient values, e.g. the 12 entries
+  [R | p] of an SE(3) pose) and ``spread`` the d tangent half-widths (≥ 0). Right for
+  manifold states (SE(3), SO(3), quaternions), where a box of ambient values is no
+  valid state.
 """
 
 from __future__ import annotations
@@ -158,6 +168,47 @@ SIMULATION_KEYS = {
 }
 
 
+def _initial_states(
+    init: Mapping[str, Any], ekf: ExtendedKalmanFilter, batch: int, gen: torch.Generator
+) -> Tensor:
+    """True initial states ``(B, n)`` (float64) from ``{low, high}`` or ``{mean, spread}``."""
+    n = ekf.state_dim
+    if "low" in init:
+        low = torch.as_tensor(init["low"], dtype=torch.float64)
+        high = torch.as_tensor(init["high"], dtype=torch.float64)
+        if low.shape != (n,) or high.shape != (n,) or (high < low).any():
+            raise ConfigError(f"simulation.initial_state needs low <= high with {n} values each")
+        unit = torch.rand(batch, n, generator=gen, dtype=torch.float64)
+        return low + (high - low) * unit
+    space = ekf.motion.state_space
+    d = space.tangent_dim
+    try:
+        mean = torch.as_tensor(init["mean"], dtype=torch.float64)
+        spread = torch.as_tensor(init["spread"], dtype=torch.float64)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(
+            f"simulation.initial_state: mean and spread must be numbers: {err}"
+        ) from err
+    if mean.shape != (n,) or not torch.isfinite(mean).all():
+        raise ConfigError(
+            f"simulation.initial_state.mean must be one point of the state space: {n} "
+            f"finite (ambient) values, got shape {tuple(mean.shape)}"
+        )
+    if spread.shape != (d,) or not torch.isfinite(spread).all() or (spread < 0).any():
+        raise ConfigError(
+            f"simulation.initial_state.spread must be {d} tangent half-widths >= 0, got "
+            f"shape {tuple(spread.shape)}"
+        )
+    if not torch.allclose(space.normalize(mean[None])[0], mean, atol=1e-6):
+        raise ConfigError(
+            "simulation.initial_state.mean is not a valid point of the state space (e.g. a "
+            "rotation block that is not orthonormal)"
+        )
+    unit = torch.rand(batch, d, generator=gen, dtype=torch.float64)
+    delta = spread * (2 * unit - 1)
+    return space.retract(mean.expand(batch, n), delta)
+
+
 def simulate_from_spec(
     spec: Mapping[str, Any],
     *,
@@ -169,8 +220,10 @@ def simulate_from_spec(
 
     The spec has keys ``num_sequences``, ``num_steps``, ``dt``, ``seed``, ``filter`` (the
     true filter spec), ``controls`` (``mean``, ``amplitude``, ``period``),
-    ``initial_state`` (``low``, ``high``: the true initial state is uniform in that box),
-    ``initial_std`` (σ₀ of the filter's prior) and optional ``rates``.
+    ``initial_state`` (``{low, high}``: the true initial state is uniform in that box of
+    ambient coordinates; or ``{mean, spread}``: x_{−1} = retract(mean, δ) with δ uniform
+    in ±spread in the tangent space, see the module docstring), ``initial_std`` (σ₀ of the
+    filter's prior) and optional ``rates``.
 
     Args:
         spec: the simulation spec.
@@ -195,7 +248,10 @@ def simulate_from_spec(
     ctrl = spec["controls"]
     check_keys(ctrl, "simulation.controls", {"mean", "amplitude", "period"}, {"mean", "amplitude"})
     init = spec["initial_state"]
-    check_keys(init, "simulation.initial_state", {"low", "high"}, {"low", "high"})
+    if isinstance(init, dict) and ("mean" in init or "spread" in init):
+        check_keys(init, "simulation.initial_state", {"mean", "spread"}, {"mean", "spread"})
+    else:
+        check_keys(init, "simulation.initial_state", {"low", "high"}, {"low", "high"})
     try:
         dt = check_dt(spec["dt"])
     except (TypeError, ValueError) as err:
@@ -222,13 +278,7 @@ def simulate_from_spec(
             f"simulation.controls.mean has {controls.shape[-1]} entries, the motion model "
             f"takes {ekf.motion.control_dim} controls"
         )
-    low = torch.as_tensor(init["low"], dtype=torch.float64)
-    high = torch.as_tensor(init["high"], dtype=torch.float64)
-    n = ekf.state_dim
-    if low.shape != (n,) or high.shape != (n,) or (high < low).any():
-        raise ConfigError(f"simulation.initial_state needs low <= high with {n} values each")
-    unit = torch.rand(batch, n, generator=gen, dtype=torch.float64)
-    x0 = (low + (high - low) * unit).to(controls.dtype)
+    x0 = _initial_states(init, ekf, batch, gen).to(controls.dtype)
     data = simulate(
         ekf, controls, x0, spec["initial_std"], dt, generator=gen, rates=spec.get("rates")
     )

@@ -1,0 +1,81 @@
+# Camera pose T ∈ SE(3) (world ← left camera optical frame: z forward, x right, y down)
+# driven by odometry twists ξ = log(ₜT_{t+1}) and a rectified stereo pair measuring
+# (u_L, v_L, disparity) of 20 known landmarks (random, seeded) in a 12 m × 8 m corridor
+# ahead. The simulator uses the TRUE values under data.simulation.filter; the model starts
+# from deliberately WRONG values under model.filter: every σ off by ×3 or ÷3,
+# f_x +10 %, f_y −10 %, c_x +20 px, c_y −20 px, baseline +10 %.
+#
+#   true   Q σ (v_x, v_y, v_z, ω_x, ω_y, ω_z) per step
+#              = 0.02, 0.015, 0.04 m, 0.002, 0.003, 0.001 rad
+#          initial 0.06, 0.005, 0.12, 0.000667, 0.009, 0.000333
+#   true   R σ (u, v, d)       = 1.0, 1.0, 0.5 px             initial 3.0, 0.333, 1.5
+#   true   f_x, f_y, c_x, c_y  = 610, 600, 320, 240           initial 671, 540, 340, 220
+#   true   baseline b          = 0.12 m                       initial 0.132
+#
+# Controls per step (dt = 0.1 s): forward 0.1 m ± 0.03, lateral / vertical ± 2 cm,
+# rotation rates ± 3 mrad (smooth sinusoids); the true initial pose is the identity
+# (looking down the corridor, +z) retracted by a uniform tangent offset (±1 m, ±0.5 m,
+# ±1 m, ±0.02, ±0.02, ±0.05 rad). Depth range 0.5–30 m, 640 × 480 images: 8–16 (mean
+# ≈ 14) landmarks in view, disparities ≈ 2–8 px (5–95 %).
+#
+# 96 sequences × 100 steps; Q converges last (R, f, c and b within 2 epochs, the
+# smallest σ, roll ω_z, only after ≈ 7): 8 epochs ≈ 4.5 min on 2 shared CPU cores.
+seed_everything: 0
+trainer:
+  max_epochs: 8              # one epoch = one full-batch L-BFGS step (up to 20 evaluations)
+  accelerator: cpu
+  devices: 1
+  logger: false
+  enable_checkpointing: true
+  default_root_dir: runs/se3_odometry_stereo
+  num_sanity_val_steps: 0
+model:
+  loss: innovation_nll
+  optimizer:
+    name: lbfgs
+    lr: 1.0
+    max_iter: 20
+    history_size: 20
+  export_path: runs/se3_odometry_stereo/learned_params.yaml
+  filter:
+    motion: {class: SE3Odometry}
+    process_noise:
+      std: [0.06, 0.005, 0.12, 0.0006666666666666666, 0.009, 0.0003333333333333333]
+      learnable: true
+    sensors:
+      stereo:
+        model: &stereo
+          class: StereoCamera
+          intrinsics: {fx: 671.0, fy: 540.0, cx: 340.0, cy: 220.0}
+          baseline: 0.132
+          learn_baseline: true
+          learn_intrinsics: true
+          landmarks: {random: {num: 20, low: [-6.0, -4.0, -2.0], high: [6.0, 4.0, 50.0], seed: 3}}
+          image_size: [640, 480]
+          depth_range: [0.5, 30.0]
+        noise: {std: [3.0, 0.3333333333333333, 1.5], learnable: true}
+data:
+  num_val_sequences: 32
+  simulation:
+    num_sequences: 96
+    num_steps: 100
+    dt: 0.1
+    seed: 0
+    controls:
+      mean: [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]
+      amplitude: [0.02, 0.02, 0.03, 0.003, 0.003, 0.003]
+      period: [3.0, 20.0]
+    initial_state:
+      mean: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+      spread: [1.0, 0.5, 1.0, 0.02, 0.02, 0.05]
+    initial_std: [0.05, 0.05, 0.05, 0.01, 0.01, 0.01]
+    filter:
+      motion: {class: SE3Odometry}
+      process_noise: {std: [0.02, 0.015, 0.04, 0.002, 0.003, 0.001]}
+      sensors:
+        stereo:
+          model:
+            <<: *stereo
+            intrinsics: {fx: 610.0, fy: 600.0, cx: 320.0, cy: 240.0}
+            baseline: 0.12
+          noise: {std: [1.0, 1.0, 0.5]}

@@ -1,0 +1,62 @@
+"""Reduced run of the ``se3_odometry_stereo`` learning scenario (issue 3): SE(3) odometry
++ a rectified stereo camera on 20 landmarks; from the default config's wrong start
+(σ ×3 / ÷3, f ±10 %, c ±20 px, baseline +10 %) it learns Q (6 σ), R (3 σ), the
+intrinsics and the baseline on 128 sequences × 40 steps (short sequences: the cost grows
+with the steps of the filter's time loop far more than with the batch).
+
+Tolerances: the reduced run has 0.53 × the default data (5 120 instead of 9 600 steps).
+The default run (96 × 100, 8 epochs) gave errors ≤ 2 % (σ), 0.00 % (f, b), 0.05 px (c);
+a 6-epoch 128 × 40 run was not yet converged in the smallest σ (roll, ω_z: −15 %), so
+all 8 epochs are kept. Bounds: baseline 1.5 %, f 0.5 %, c 1.5 px, σ 10 %, held-out RMSE
+within 2 % of the true-parameter filter.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from training.cli import cli_main
+
+CONFIG = Path(__file__).resolve().parent.parent / "configs" / "se3_odometry_stereo.yaml"
+
+
+def test_se3_stereo_learns_noise_intrinsics_and_baseline_on_a_reduced_run(tmp_path):
+    args = [
+        "fit",
+        "--config",
+        str(CONFIG),
+        "--trainer.default_root_dir",
+        str(tmp_path),
+        "--trainer.enable_progress_bar",
+        "false",
+        "--trainer.enable_model_summary",
+        "false",
+        "--model.export_path",
+        str(tmp_path / "learned.yaml"),
+        "--data.simulation.num_sequences",
+        "128",
+        "--data.simulation.num_steps",
+        "40",
+        "--data.num_val_sequences",
+        "16",
+    ]
+    summary = cli_main(args).model.summary
+    learned, true, initial = summary["learned"], summary["true"], summary["initial"]
+    cfg = yaml.safe_load(CONFIG.read_text())
+    true_camera = cfg["data"]["simulation"]["filter"]["sensors"]["stereo"]["model"]
+    assert true["stereo.baseline"] == pytest.approx(true_camera["baseline"])
+    assert initial["stereo.baseline"] == pytest.approx(1.1 * true_camera["baseline"])
+    assert learned["stereo.baseline"] == pytest.approx(true["stereo.baseline"], rel=0.015)
+    for key in ("stereo.fx", "stereo.fy"):
+        assert learned[key] == pytest.approx(true[key], rel=0.005), key
+    for key in ("stereo.cx", "stereo.cy"):
+        assert learned[key] == pytest.approx(true[key], abs=1.5), key
+    stds = [k for k in true if ".std[" in k]
+    assert len(stds) == 9  # Q (6) and R (u, v, disparity)
+    for key in stds:
+        assert learned[key] == pytest.approx(true[key], rel=0.10), key
+    rmse = summary["held_out"]["position_rmse"]
+    assert rmse < 1.02 * summary["held_out_true_params"]["position_rmse"]
