@@ -291,8 +291,6 @@ def test_gradcheck_through_predict_and_update_wrt_q_r_intrinsics():
     r_param = ekf.measurement_noise["camera"].log_std
 
     def fn(log_q, log_r, focal, center):
-        with torch.no_grad():
-            q_param.copy_(log_q.detach())
         # Functional re-binding keeps gradcheck's inputs in the graph.
         q = torch.diag_embed((ekf.process_noise.min_std + torch.exp(log_q)) ** 2)
         chol_r = torch.diag_embed(ekf.measurement_noise["camera"].min_std + torch.exp(log_r))

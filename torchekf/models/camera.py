@@ -28,7 +28,14 @@ from torchekf.manifolds import VectorSpace
 from torchekf.models.base import ObservationModel
 from torchekf.models.diffdrive import PLANAR_POSE
 
-__all__ = ["PinholeIntrinsics", "PinholeDepthCamera", "project_with_depth", "yaw_rotation"]
+__all__ = [
+    "PinholeIntrinsics",
+    "PinholeDepthCamera",
+    "planar_sensor_points",
+    "planar_sensor_to_world",
+    "project_with_depth",
+    "yaw_rotation",
+]
 
 _MIN_DEPTH = 1e-6
 
@@ -148,6 +155,59 @@ def yaw_rotation(theta: Tensor) -> Tensor:
     )
 
 
+def planar_sensor_points(
+    state: Tensor, landmarks: Tensor, extrinsic: Tensor
+) -> tuple[Tensor, Tensor]:
+    """World landmarks in the frame of a sensor on a planar robot, and their Jacobian.
+
+    p_r = R(θ)ᵀ (m − t) with t = (x, y, 0), p_s = M [p_r; 1]; ∂p_s/∂(x, y, θ) = R_M ∂p_r,
+    ∂p_r/∂(x, y) = −R(θ)ᵀ e_{x,y} and ∂p_r/∂θ = (p_r,y, −p_r,x, 0). Written with
+    elementwise ops: B·K tiny 3×3 matmuls are slow on CPU.
+
+    Args:
+        state: (x, y, θ) ``(*B, 3)``.
+        landmarks: m ``(K, 3)`` or per sample ``(B, K', 3)``.
+        extrinsic: M ``(4, 4)`` with p_s = M · p_r.
+
+    Returns:
+        ``(p_s (*B, K, 3), ∂p_s/∂(x, y, θ) (*B, K, 3, 3))``.
+    """
+    c, s = torch.cos(state[..., 2:3]), torch.sin(state[..., 2:3])
+    dx = landmarks[..., 0] - state[..., 0:1]
+    dy = landmarks[..., 1] - state[..., 1:2]
+    x_r, y_r = c * dx + s * dy, -s * dx + c * dy
+    p_r = torch.stack((x_r, y_r, landmarks[..., 2].expand_as(x_r)), -1)
+    rot, trans = extrinsic[:3, :3], extrinsic[:3, 3]
+    zero = torch.zeros_like(x_r)
+    jac_r = torch.stack(
+        (
+            torch.stack((-c.expand_as(x_r), -s.expand_as(x_r), y_r), -1),
+            torch.stack((s.expand_as(x_r), -c.expand_as(x_r), -x_r), -1),
+            torch.stack((zero, zero, zero), -1),
+        ),
+        -2,
+    )
+    return p_r @ rot.T + trans, torch.einsum("ij,...jk->...ik", rot, jac_r)
+
+
+def planar_sensor_to_world(state: Tensor, points: Tensor, extrinsic: Tensor) -> Tensor:
+    """Inverse of :func:`planar_sensor_points`: p_r = M⁻¹ [p_s; 1], m = R(θ) p_r + t.
+
+    Args:
+        state: (x, y, θ) ``(*B, 3)``.
+        points: p_s ``(*B, K, 3)``.
+        extrinsic: M ``(4, 4)``.
+
+    Returns:
+        World points ``(*B, K, 3)``.
+    """
+    inv = se3.inverse(extrinsic)
+    p_r = points @ inv[:3, :3].T + inv[:3, 3]
+    rot = yaw_rotation(state[..., 2])[..., None, :, :]
+    trans = torch.cat((state[..., :2], torch.zeros_like(state[..., :1])), -1)[..., None, :]
+    return (rot @ p_r[..., None])[..., 0] + trans
+
+
 class PinholeDepthCamera(ObservationModel):
     """Pixel (u, v) and depth of K known world landmarks seen from a planar robot.
 
@@ -203,26 +263,7 @@ class PinholeDepthCamera(ObservationModel):
         Returns:
             ``(p_c (*B, K, 3), ∂p_c/∂x (*B, K, 3, 3))`` (K' landmarks with ``index``).
         """
-        # Written with elementwise ops: B·K tiny 3×3 matmuls are slow on CPU.
-        lm = self._landmarks(index)
-        c, s = torch.cos(state[..., 2:3]), torch.sin(state[..., 2:3])
-        dx = lm[..., 0] - state[..., 0:1]
-        dy = lm[..., 1] - state[..., 1:2]
-        x_r, y_r = c * dx + s * dy, -s * dx + c * dy
-        p_r = torch.stack((x_r, y_r, lm[..., 2].expand_as(x_r)), -1)
-        r_rc, t_rc = self.extrinsic[:3, :3], self.extrinsic[:3, 3]
-        p_c = p_r @ r_rc.T + t_rc
-        # ∂p_r/∂(x, y) = −Rᵀ e_{x,y} = (−c, s, 0), (−s, −c, 0);  ∂p_r/∂θ = (y_r, −x_r, 0).
-        zero = torch.zeros_like(x_r)
-        jac_r = torch.stack(
-            (
-                torch.stack((-c.expand_as(x_r), -s.expand_as(x_r), y_r), -1),
-                torch.stack((s.expand_as(x_r), -c.expand_as(x_r), -x_r), -1),
-                torch.stack((zero, zero, zero), -1),
-            ),
-            -2,
-        )
-        return p_c, torch.einsum("ij,...jk->...ik", r_rc, jac_r)
+        return planar_sensor_points(state, self._landmarks(index), self.extrinsic)
 
     def forward(self, state: Tensor) -> Tensor:
         p_c, _ = self.camera_points(state)
@@ -248,8 +289,8 @@ class PinholeDepthCamera(ObservationModel):
 
     def visible(self, state: Tensor) -> Tensor:
         """In front, within the depth range and inside the image."""
-        z = self(state)
         p_c, _ = self.camera_points(state)
+        z, _ = project_with_depth(p_c, self.intrinsics.values())
         depth = p_c[..., 2]
         width, height = self.image_size
         return (
@@ -278,12 +319,7 @@ class PinholeDepthCamera(ObservationModel):
         u, v, depth = measurement.unbind(-1)
         y = (v - cy) * depth / fy
         x = (u - cx) * depth / fx - s * y / fx
-        p_c = torch.stack((x, y, depth), -1)
-        inv = se3.inverse(self.extrinsic)
-        p_r = p_c @ inv[:3, :3].T + inv[:3, 3]
-        rot = yaw_rotation(state[..., 2])[..., None, :, :]
-        trans = torch.cat((state[..., :2], torch.zeros_like(state[..., :1])), -1)[..., None, :]
-        return (rot @ p_r[..., None])[..., 0] + trans
+        return planar_sensor_to_world(state, torch.stack((x, y, depth), -1), self.extrinsic)
 
     def spec(self) -> dict:
         return {

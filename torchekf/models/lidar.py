@@ -36,10 +36,9 @@ import torch
 from torch import Tensor
 
 from torchekf.extrinsics import check_transform
-from torchekf.lie import se3
 from torchekf.manifolds import VectorSpace, wrap_angle
 from torchekf.models.base import ObservationModel
-from torchekf.models.camera import yaw_rotation
+from torchekf.models.camera import planar_sensor_points, planar_sensor_to_world
 from torchekf.models.diffdrive import PLANAR_POSE
 
 __all__ = ["RangeAzimuthElevationLidar", "RangeAzimuthLidar"]
@@ -104,22 +103,7 @@ class _Lidar(ObservationModel):
         Returns:
             ``(m̄ (*B, K, 3), ∂m̄/∂x (*B, K, 3, 3))`` (K' landmarks with ``index``).
         """
-        # Written with elementwise ops: B·K tiny 3×3 matmuls are slow on CPU.
-        lm = self._landmarks(index)
-        c, s = torch.cos(state[..., 2:3]), torch.sin(state[..., 2:3])
-        dx = lm[..., 0] - state[..., 0:1]
-        dy = lm[..., 1] - state[..., 1:2]
-        x_r, y_r, z_r = c * dx + s * dy, -s * dx + c * dy, lm[..., 2]
-        rot, trans = self.extrinsic[:3, :3], self.extrinsic[:3, 3]
-        points = torch.stack(
-            [rot[i, 0] * x_r + rot[i, 1] * y_r + (rot[i, 2] * z_r + trans[i]) for i in range(3)],
-            -1,
-        )
-        # ∂p_r/∂(x, y, θ): row x_r = (−c, −s, y_r), row y_r = (s, −c, −x_r), row z_r = 0.
-        row_x = torch.stack((-c.expand_as(x_r), -s.expand_as(x_r), y_r), -1)
-        row_y = torch.stack((s.expand_as(x_r), -c.expand_as(x_r), -x_r), -1)
-        jac = torch.stack([rot[i, 0] * row_x + rot[i, 1] * row_y for i in range(3)], -2)
-        return points, jac
+        return planar_sensor_points(state, self._landmarks(index), self.extrinsic)
 
     def _predict(
         self, state: Tensor, index: Tensor | None, with_jacobian: bool
@@ -202,11 +186,7 @@ class _Lidar(ObservationModel):
         points = torch.stack(
             (flat * torch.cos(azimuth), flat * torch.sin(azimuth), r * torch.sin(elevation)), -1
         )
-        inv = se3.inverse(self.extrinsic)
-        p_r = points @ inv[:3, :3].T + inv[:3, 3]
-        rot = yaw_rotation(state[..., 2])[..., None, :, :]
-        trans = torch.cat((state[..., :2], torch.zeros_like(state[..., :1])), -1)[..., None, :]
-        return (rot @ p_r[..., None])[..., 0] + trans
+        return planar_sensor_to_world(state, points, self.extrinsic)
 
     def spec(self) -> dict:
         return {
