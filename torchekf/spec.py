@@ -44,7 +44,6 @@ from torchekf.models import (
     MotionModel,
     ObservationModel,
     PinholeDepthCamera,
-    PinholeIntrinsics,
     PoseKinematics,
     PositionSensor,
     QuadrotorDynamics,
@@ -127,40 +126,6 @@ def _extrinsic(spec, path: str, base_dir: Path | None) -> torch.Tensor:
     return check_transform(spec, path)
 
 
-def _camera(spec: dict, path: str, base_dir: Path | None) -> PinholeDepthCamera:
-    allowed = {
-        "class",
-        "intrinsics",
-        "learn_intrinsics",
-        "learn_skew",
-        "extrinsic",
-        "landmarks",
-        "image_size",
-        "depth_range",
-    }
-    check_keys(spec, path, allowed, {"class", "intrinsics", "extrinsic", "landmarks"})
-    intr = spec["intrinsics"]
-    check_keys(
-        intr, f"{path}.intrinsics", {"fx", "fy", "cx", "cy", "skew"}, {"fx", "fy", "cx", "cy"}
-    )
-    intrinsics = PinholeIntrinsics(
-        float(intr["fx"]),
-        float(intr["fy"]),
-        float(intr["cx"]),
-        float(intr["cy"]),
-        float(intr.get("skew", 0.0)),
-        learnable=bool(spec.get("learn_intrinsics", True)),
-        learn_skew=bool(spec.get("learn_skew", False)),
-    )
-    kwargs = {k: spec[k] for k in ("image_size", "depth_range") if k in spec}
-    return PinholeDepthCamera(
-        _landmarks(spec["landmarks"], f"{path}.landmarks"),
-        intrinsics,
-        _extrinsic(spec["extrinsic"], f"{path}.extrinsic", base_dir),
-        **kwargs,
-    )
-
-
 def _from_signature(cls: type, spec: dict, path: str):
     params = inspect.signature(cls).parameters
     kwargs = {k: v for k, v in spec.items() if k != "class"}
@@ -215,8 +180,6 @@ def _build_model(spec, path: str, registry: dict[str, type], base: type, base_di
     if not isinstance(spec, dict) or "class" not in spec:
         raise ConfigError(f"{path} must be a mapping with a 'class' key, got {spec!r}")
     name = spec["class"]
-    if name == "PinholeDepthCamera":
-        return _camera(spec, path, base_dir)
     cls = registry.get(name) or _import_class(name, path)
     if not (isinstance(cls, type) and issubclass(cls, base)):
         raise ConfigError(f"{path}.class {name!r} is not a {base.__name__}")

@@ -17,7 +17,7 @@ The inverse "mapping function" (Camera-EKF §4) lifts (u, v, depth) back to the 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -31,6 +31,7 @@ from torchekf.models.diffdrive import PLANAR_POSE
 __all__ = [
     "PinholeIntrinsics",
     "PinholeDepthCamera",
+    "as_intrinsics",
     "planar_sensor_points",
     "planar_sensor_to_world",
     "project_with_depth",
@@ -109,6 +110,59 @@ class PinholeIntrinsics(nn.Module):
     def spec(self) -> dict:
         fx, fy, cx, cy, s = self.values().detach().tolist()
         return {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "skew": s}
+
+
+_INTRINSIC_KEYS = ("fx", "fy", "cx", "cy", "skew")
+
+
+def as_intrinsics(
+    intrinsics: PinholeIntrinsics | Mapping,
+    learn_intrinsics: bool | None = None,
+    learn_skew: bool | None = None,
+) -> PinholeIntrinsics:
+    """A :class:`PinholeIntrinsics` from itself or from its ``spec()`` mapping.
+
+    Args:
+        intrinsics: a ``PinholeIntrinsics`` or a mapping ``{fx, fy, cx, cy[, skew]}``.
+        learn_intrinsics, learn_skew: for a mapping, the flags of the new object (default
+            True / False); for an object, None or its own flags (a contradiction is an
+            error, not silently ignored).
+
+    Returns:
+        The intrinsics.
+    """
+    if isinstance(intrinsics, PinholeIntrinsics):
+        for name, flag, actual in (
+            ("learn_intrinsics", learn_intrinsics, intrinsics.learnable),
+            ("learn_skew", learn_skew, intrinsics.learn_skew),
+        ):
+            if flag is not None and bool(flag) != actual:
+                raise ValueError(
+                    f"{name}={flag!r} contradicts the given PinholeIntrinsics ({actual}); "
+                    "set it on the PinholeIntrinsics or pass a mapping"
+                )
+        return intrinsics
+    if isinstance(intrinsics, Mapping):
+        unknown = set(intrinsics) - set(_INTRINSIC_KEYS)
+        missing = {"fx", "fy", "cx", "cy"} - set(intrinsics)
+        if unknown or missing:
+            raise ValueError(
+                "intrinsics mapping needs keys fx, fy, cx, cy (and optionally skew); "
+                f"missing {sorted(missing)}, unknown {sorted(unknown)}"
+            )
+        return PinholeIntrinsics(
+            float(intrinsics["fx"]),
+            float(intrinsics["fy"]),
+            float(intrinsics["cx"]),
+            float(intrinsics["cy"]),
+            float(intrinsics.get("skew", 0.0)),
+            learnable=True if learn_intrinsics is None else bool(learn_intrinsics),
+            learn_skew=False if learn_skew is None else bool(learn_skew),
+        )
+    raise ValueError(
+        "intrinsics must be a PinholeIntrinsics or a mapping {fx, fy, cx, cy[, skew]}, "
+        f"got {type(intrinsics).__name__}"
+    )
 
 
 def project_with_depth(points: Tensor, intrinsics: Tensor) -> tuple[Tensor, Tensor]:
@@ -213,20 +267,23 @@ class PinholeDepthCamera(ObservationModel):
 
     Args:
         landmarks: world points m_k, ``(K, 3)``.
-        intrinsics: a :class:`PinholeIntrinsics`.
+        intrinsics: a :class:`PinholeIntrinsics` or its mapping ``{fx, fy, cx, cy[, skew]}``.
         extrinsic: M_rc ``(4, 4)`` with p_cam = M_rc · p_robot.
         image_size: (width, height) in pixels; a pixel is inside when 0 ≤ u < width and
             0 ≤ v < height.
         depth_range: (min, max) depth in meters at which the sensor returns a point.
+        learn_intrinsics, learn_skew: see :func:`as_intrinsics`.
     """
 
     def __init__(
         self,
         landmarks,
-        intrinsics: PinholeIntrinsics,
+        intrinsics: PinholeIntrinsics | Mapping,
         extrinsic,
         image_size: Sequence[float] = (640, 480),
         depth_range: Sequence[float] = (0.1, 20.0),
+        learn_intrinsics: bool | None = None,
+        learn_skew: bool | None = None,
     ) -> None:
         super().__init__()
         lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
@@ -242,7 +299,7 @@ class PinholeDepthCamera(ObservationModel):
             )
         self.register_buffer("landmarks", lm)
         self.register_buffer("extrinsic", check_transform(extrinsic, "extrinsic").to(lm.dtype))
-        self.intrinsics = intrinsics
+        self.intrinsics = as_intrinsics(intrinsics, learn_intrinsics, learn_skew)
         self.image_size = (float(image_size[0]), float(image_size[1]))
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.state_space = PLANAR_POSE
@@ -326,6 +383,7 @@ class PinholeDepthCamera(ObservationModel):
             "class": "PinholeDepthCamera",
             "intrinsics": self.intrinsics.spec(),
             "learn_intrinsics": self.intrinsics.learnable,
+            "learn_skew": self.intrinsics.learn_skew,
             "extrinsic": self.extrinsic.tolist(),
             "landmarks": self.landmarks.tolist(),
             "image_size": list(self.image_size),

@@ -197,7 +197,7 @@ class RadialPinholeCamera(PoseCamera):
         extrinsic: M ``(4, 4)``, body → camera (p_cam = M p_body); default identity.
         image_size, depth_range: as for :class:`~torchekf.models.stereo.PoseCamera`.
         learn_distortion: learn (a₁, a₂).
-        learn_intrinsics, learn_skew: see :func:`~torchekf.models.stereo.as_intrinsics`.
+        learn_intrinsics, learn_skew: see :func:`~torchekf.models.camera.as_intrinsics`.
         state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
             the spec of one.
     """

@@ -39,62 +39,10 @@ from torch import Tensor, nn
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3
 from torchekf.manifolds import Manifold, VectorSpace
-from torchekf.models.camera import PinholeIntrinsics
+from torchekf.models.camera import PinholeIntrinsics, as_intrinsics
 from torchekf.models.pose_sensors import PoseObservationModel, check_landmarks
 
-__all__ = ["PoseCamera", "StereoCamera", "as_intrinsics"]
-
-_INTRINSIC_KEYS = ("fx", "fy", "cx", "cy", "skew")
-
-
-def as_intrinsics(
-    intrinsics: PinholeIntrinsics | Mapping,
-    learn_intrinsics: bool | None = None,
-    learn_skew: bool | None = None,
-) -> PinholeIntrinsics:
-    """A :class:`PinholeIntrinsics` from itself or from its ``spec()`` mapping.
-
-    Args:
-        intrinsics: a ``PinholeIntrinsics`` or a mapping ``{fx, fy, cx, cy[, skew]}``.
-        learn_intrinsics, learn_skew: for a mapping, the flags of the new object (default
-            True / False); for an object, None or its own flags (a contradiction is an
-            error, not silently ignored).
-
-    Returns:
-        The intrinsics.
-    """
-    if isinstance(intrinsics, PinholeIntrinsics):
-        for name, flag, actual in (
-            ("learn_intrinsics", learn_intrinsics, intrinsics.learnable),
-            ("learn_skew", learn_skew, intrinsics.learn_skew),
-        ):
-            if flag is not None and bool(flag) != actual:
-                raise ValueError(
-                    f"{name}={flag!r} contradicts the given PinholeIntrinsics ({actual}); "
-                    "set it on the PinholeIntrinsics or pass a mapping"
-                )
-        return intrinsics
-    if isinstance(intrinsics, Mapping):
-        unknown = set(intrinsics) - set(_INTRINSIC_KEYS)
-        missing = {"fx", "fy", "cx", "cy"} - set(intrinsics)
-        if unknown or missing:
-            raise ValueError(
-                "intrinsics mapping needs keys fx, fy, cx, cy (and optionally skew); "
-                f"missing {sorted(missing)}, unknown {sorted(unknown)}"
-            )
-        return PinholeIntrinsics(
-            float(intrinsics["fx"]),
-            float(intrinsics["fy"]),
-            float(intrinsics["cx"]),
-            float(intrinsics["cy"]),
-            float(intrinsics.get("skew", 0.0)),
-            learnable=True if learn_intrinsics is None else bool(learn_intrinsics),
-            learn_skew=False if learn_skew is None else bool(learn_skew),
-        )
-    raise ValueError(
-        "intrinsics must be a PinholeIntrinsics or a mapping {fx, fy, cx, cy[, skew]}, "
-        f"got {type(intrinsics).__name__}"
-    )
+__all__ = ["PoseCamera", "StereoCamera"]
 
 
 class PoseCamera(PoseObservationModel):
