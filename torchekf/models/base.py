@@ -28,6 +28,7 @@ __all__ = [
     "ObservationModel",
     "FunctionMotionModel",
     "FunctionObservationModel",
+    "check_landmarks",
     "gather_blocks",
 ]
 
@@ -45,6 +46,25 @@ def gather_blocks(blocks: Tensor, index: Tensor) -> Tensor:
     extra = blocks.shape[2:]
     idx = index.reshape(index.shape + (1,) * len(extra)).expand(*index.shape, *extra)
     return torch.gather(blocks, 1, idx)
+
+
+def check_landmarks(landmarks, widths: tuple[int, ...] = (3,)) -> Tensor:
+    """Validate known landmarks: a finite ``(K, w)`` array with K ≥ 1 and w in ``widths``.
+
+    Args:
+        landmarks: array-like ``(K, w)``.
+        widths: the allowed numbers of coordinates per landmark.
+
+    Returns:
+        The landmarks as a tensor of the default dtype.
+    """
+    lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
+    if lm.ndim != 2 or lm.shape[1] not in widths or lm.shape[0] == 0:
+        wanted = " or ".join(f"(K, {w})" for w in widths)
+        raise ValueError(f"landmarks must have shape {wanted}, got {tuple(lm.shape)}")
+    if not torch.isfinite(lm).all():
+        raise ValueError("landmarks must be finite")
+    return lm
 
 
 def _flatten_batch(t: Tensor, event_dims: int) -> tuple[Tensor, torch.Size]:

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3
 from torchekf.manifolds import VectorSpace
-from torchekf.models.base import ObservationModel
+from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.models.diffdrive import PLANAR_POSE
 
 __all__ = [
@@ -286,11 +286,7 @@ class PinholeDepthCamera(ObservationModel):
         learn_skew: bool | None = None,
     ) -> None:
         super().__init__()
-        lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
-        if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] == 0:
-            raise ValueError(f"landmarks must have shape (K, 3), got {tuple(lm.shape)}")
-        if not torch.isfinite(lm).all():
-            raise ValueError("landmarks must be finite")
+        lm = check_landmarks(landmarks)
         if len(image_size) != 2 or min(image_size) <= 0:
             raise ValueError(f"image_size must be (width, height) > 0, got {image_size!r}")
         if len(depth_range) != 2 or not 0 < depth_range[0] < depth_range[1]:

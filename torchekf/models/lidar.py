@@ -37,7 +37,7 @@ from torch import Tensor
 
 from torchekf.extrinsics import check_transform
 from torchekf.manifolds import VectorSpace, wrap_angle
-from torchekf.models.base import ObservationModel
+from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.models.camera import planar_sensor_points, planar_sensor_to_world
 from torchekf.models.diffdrive import PLANAR_POSE
 
@@ -59,13 +59,7 @@ class _Lidar(ObservationModel):
         min_range: float = 0.0,
     ) -> None:
         super().__init__()
-        lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
-        shapes = (2, 3) if self._planar else (3,)
-        if lm.ndim != 2 or lm.shape[1] not in shapes or lm.shape[0] == 0:
-            wanted = "(K, 2) or (K, 3)" if self._planar else "(K, 3)"
-            raise ValueError(f"landmarks must have shape {wanted}, got {tuple(lm.shape)}")
-        if not torch.isfinite(lm).all():
-            raise ValueError("landmarks must be finite")
+        lm = check_landmarks(landmarks, (2, 3) if self._planar else (3,))
         if not (math.isfinite(float(min_range)) and float(min_range) >= 0):
             raise ValueError(f"min_range must be a finite number >= 0 (meters), got {min_range!r}")
         if max_range is not None and not float(max_range) > float(min_range):

@@ -34,14 +34,13 @@ from torchekf.extrinsics import check_transform
 from torchekf.lie import se3, so3
 from torchekf.lie_spaces import ProductSpace, SE3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
-from torchekf.models.base import ObservationModel, gather_blocks
+from torchekf.models.base import ObservationModel, check_landmarks, gather_blocks
 
 __all__ = [
     "PoseObservationModel",
     "PositionSensor",
     "LandmarkPositionSensor",
     "pose_state_space",
-    "check_landmarks",
 ]
 
 POSE_DIM = 12
@@ -70,16 +69,6 @@ def pose_state_space(state_space: Manifold | Mapping | None) -> Manifold:
         "state_space must be SE3Space() or a ProductSpace whose first component is "
         f"SE3Space() (the pose), got {state_space!r}"
     )
-
-
-def check_landmarks(landmarks) -> Tensor:
-    """Landmarks as a finite ``(K, 3)`` tensor of the default dtype (K ≥ 1)."""
-    lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
-    if lm.ndim != 2 or lm.shape[1] != 3 or lm.shape[0] == 0:
-        raise ValueError(f"landmarks must have shape (K, 3), got {tuple(lm.shape)}")
-    if not torch.isfinite(lm).all():
-        raise ValueError("landmarks must be finite")
-    return lm
 
 
 def _vector3(value, name: str) -> Tensor:

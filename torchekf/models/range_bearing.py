@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from torchekf.manifolds import VectorSpace, wrap_angle
-from torchekf.models.base import ObservationModel
+from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.models.diffdrive import PLANAR_POSE
 
 __all__ = ["RangeSensor", "BearingSensor", "RangeBearingSensor"]
@@ -63,11 +63,7 @@ class _PlanarLandmarkSensor(ObservationModel):
         learn_sensor_offset: bool = False,
     ) -> None:
         super().__init__()
-        lm = torch.as_tensor(landmarks, dtype=torch.get_default_dtype())
-        if lm.ndim != 2 or lm.shape[1] not in (2, 3) or lm.shape[0] == 0:
-            raise ValueError(f"landmarks must have shape (K, 2) or (K, 3), got {tuple(lm.shape)}")
-        if not torch.isfinite(lm).all():
-            raise ValueError("landmarks must be finite")
+        lm = check_landmarks(landmarks, (2, 3))
         offset = torch.as_tensor(sensor_offset, dtype=lm.dtype)
         if offset.shape != (2,) or not torch.isfinite(offset).all():
             raise ValueError(

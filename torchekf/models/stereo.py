@@ -39,8 +39,9 @@ from torch import Tensor, nn
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3
 from torchekf.manifolds import Manifold, VectorSpace
+from torchekf.models.base import check_landmarks
 from torchekf.models.camera import PinholeIntrinsics, as_intrinsics
-from torchekf.models.pose_sensors import PoseObservationModel, check_landmarks
+from torchekf.models.pose_sensors import PoseObservationModel
 
 __all__ = ["PoseCamera", "StereoCamera"]
 
