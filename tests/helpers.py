@@ -6,6 +6,8 @@ import torch
 
 from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter
+from torchekf.lie_spaces import ProductSpace, SO3Space
+from torchekf.manifolds import VectorSpace
 from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
 from torchekf.noise import DiagonalCovariance, FullCovariance
 
@@ -72,3 +74,32 @@ def run_camera(ekf, data, **kw):
         {"camera": data["mask_camera"]},
         **kw,
     )
+
+
+# A pose state in the p/R layout (quadrotor / IMU states), with R before p and components
+# around them, so slices and column placement are exercised.
+PR_SPACE = ProductSpace(
+    [("v", VectorSpace(3)), ("R", SO3Space()), ("p", VectorSpace(3)), ("b", VectorSpace(2))]
+)
+
+
+def pose_to_pr_layout(x: torch.Tensor, seed: int = 0) -> torch.Tensor:
+    """SE(3)-first states ``(*B, 12 + ...)`` → :data:`PR_SPACE` states with the same pose."""
+    gen = torch.Generator().manual_seed(seed)
+    top = x[..., :12].reshape(*x.shape[:-1], 3, 4)
+    batch = x.shape[:-1]
+    return PR_SPACE.join(
+        {
+            "v": torch.randn(*batch, 3, generator=gen),
+            "R": top[..., :3].reshape(*batch, 9),
+            "p": top[..., 3],
+            "b": torch.randn(*batch, 2, generator=gen),
+        }
+    )
+
+
+def pr_other_columns() -> list[int]:
+    """Tangent columns of :data:`PR_SPACE` that are neither δp nor δφ."""
+    pose_cols = set(range(PR_SPACE.tangent_dim)[PR_SPACE.tangent_slice("p")])
+    pose_cols |= set(range(PR_SPACE.tangent_dim)[PR_SPACE.tangent_slice("R")])
+    return [i for i in range(PR_SPACE.tangent_dim) if i not in pose_cols]

@@ -10,7 +10,7 @@ import math
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import PR_SPACE, central_difference, pose_to_pr_layout, pr_other_columns
 from torch import nn
 from torch.func import functional_call, jacfwd, vmap
 
@@ -61,6 +61,8 @@ def camera(space=None, num=8, **kw) -> RadialPinholeCamera:
 def random_states(batch, space, seed=0, scale=0.15) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     x = SE3Space.from_matrix(se3.exp(scale * torch.randn(*batch, 6, generator=gen)))
+    if space == PR_SPACE:
+        return pose_to_pr_layout(x, seed)
     if space.dim > 12:
         x = torch.cat((x, torch.randn(*batch, space.dim - 12, generator=gen)), -1)
     return x
@@ -163,7 +165,7 @@ def test_camera_by_hand():
     assert cam.measurement_names == ("u", "v")
 
 
-@pytest.mark.parametrize("space", [None, PRODUCT], ids=["se3", "product"])
+@pytest.mark.parametrize("space", [None, PRODUCT, PR_SPACE], ids=["se3", "product", "p_R"])
 def test_camera_jacobian_equals_autodiff_and_finite_differences(space):
     cam = camera(space)
     x = random_states((4,), cam.state_space, seed=1)
@@ -175,8 +177,10 @@ def test_camera_jacobian_equals_autodiff_and_finite_differences(space):
     zero = torch.zeros(4, cam.state_space.tangent_dim)
     fd = central_difference(lambda d: cam(cam.state_space.retract(x, d)), zero)
     torch.testing.assert_close(jac, fd, rtol=1e-7, atol=1e-7)
-    if space is not None:
+    if space == PRODUCT:
         assert (jac[..., 6:] == 0).all()
+    if space == PR_SPACE:
+        assert (jac[..., pr_other_columns()] == 0).all()
 
 
 def test_camera_batched_equals_loop_and_index_equals_gathering():

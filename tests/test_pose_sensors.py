@@ -9,7 +9,7 @@ import math
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import PR_SPACE, central_difference, pose_to_pr_layout, pr_other_columns
 from torch import nn
 from torch.func import functional_call
 
@@ -36,6 +36,8 @@ def random_states(batch, space, seed=0) -> torch.Tensor:
     xi = torch.randn(*batch, 6, generator=gen)
     xi[..., 3:] *= 1.2
     x = SE3Space.from_matrix(se3.exp(xi))
+    if space == PR_SPACE:
+        return pose_to_pr_layout(x, seed)
     if space.dim > 12:
         x = torch.cat((x, torch.randn(*batch, space.dim - 12, generator=gen)), -1)
     return x
@@ -114,7 +116,7 @@ def test_landmark_position_sensor_by_hand_and_derived_jacobian():
     torch.testing.assert_close(jac[..., 3:], so3.hat(z))
 
 
-@pytest.mark.parametrize("space", SPACES, ids=["se3", "product"])
+@pytest.mark.parametrize("space", SPACES + [PR_SPACE], ids=["se3", "product", "p_R"])
 @pytest.mark.parametrize("kind", KINDS)
 def test_jacobian_equals_autodiff_and_finite_differences(kind, space):
     model = make(kind, space)
@@ -125,8 +127,23 @@ def test_jacobian_equals_autodiff_and_finite_differences(kind, space):
     torch.testing.assert_close(z, z_auto, rtol=0, atol=1e-12)
     torch.testing.assert_close(jac, jac_auto, rtol=0, atol=1e-12)
     torch.testing.assert_close(jac, retract_fd(model, x), rtol=1e-7, atol=1e-7)
-    if space is not None:
+    if space == PRODUCT:
         assert (jac[..., 6:] == 0).all()  # other components of the state
+    if space == PR_SPACE:
+        assert (jac[..., pr_other_columns()] == 0).all()
+
+
+def test_position_rotation_layout_reads_the_same_pose():
+    """The p/R layout measures the same values as the SE(3) layout of the same pose, and
+    a world-frame shift δp of the GPS moves z by exactly δp (∂z/∂δp = I)."""
+    x = random_states((3,), SE3Space(), seed=7)
+    x_pr = pose_to_pr_layout(x, seed=7)
+    for kind in KINDS:
+        torch.testing.assert_close(make(kind, PR_SPACE)(x_pr), make(kind)(x), rtol=0, atol=1e-14)
+    _, jac = make("gps", PR_SPACE).jacobian(x_pr)
+    torch.testing.assert_close(
+        jac[..., PR_SPACE.tangent_slice("p")], torch.eye(3).expand(3, 1, 3, 3), rtol=0, atol=1e-14
+    )
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -10,7 +10,7 @@ import math
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import PR_SPACE, central_difference, pose_to_pr_layout, pr_other_columns
 from torch import nn
 from torch.func import functional_call
 
@@ -57,6 +57,8 @@ def camera(space=None, **kw) -> StereoCamera:
 def random_states(batch, space, seed=0, scale=0.15) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     x = SE3Space.from_matrix(se3.exp(scale * torch.randn(*batch, 6, generator=gen)))
+    if space == PR_SPACE:
+        return pose_to_pr_layout(x, seed)
     if space.dim > 12:
         x = torch.cat((x, torch.randn(*batch, space.dim - 12, generator=gen)), -1)
     return x
@@ -104,7 +106,7 @@ def test_disparity_and_pixels_by_hand():
     torch.testing.assert_close(cam.baseline, torch.tensor(0.12))
 
 
-@pytest.mark.parametrize("space", [None, PRODUCT], ids=["se3", "product"])
+@pytest.mark.parametrize("space", [None, PRODUCT, PR_SPACE], ids=["se3", "product", "p_R"])
 def test_jacobian_equals_autodiff_and_finite_differences(space):
     cam = camera(space)
     x = random_states((4,), cam.state_space, seed=1)
@@ -115,8 +117,10 @@ def test_jacobian_equals_autodiff_and_finite_differences(space):
     torch.testing.assert_close(z, z_auto, rtol=0, atol=1e-12)
     torch.testing.assert_close(jac, jac_auto, rtol=1e-12, atol=1e-10)
     torch.testing.assert_close(jac, retract_fd(cam, x), rtol=1e-7, atol=1e-7)
-    if space is not None:
+    if space == PRODUCT:
         assert (jac[..., 6:] == 0).all()
+    if space == PR_SPACE:
+        assert (jac[..., pr_other_columns()] == 0).all()
 
 
 def test_batched_equals_loop_and_index_equals_gathering():

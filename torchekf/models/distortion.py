@@ -267,7 +267,7 @@ class RadialPinholeCamera(PoseCamera):
         d_x = dist[..., 0, 0:1] * n_x + dist[..., 0, 1:2] * n_y
         d_y = dist[..., 1, 0:1] * n_x + dist[..., 1, 1:2] * n_y
         jac = torch.stack((fx * d_x + s * d_y, fy * d_y), -2)
-        return self._pixels(x_d), self.embed(jac)
+        return self._pixels(x_d), self.embed(jac, self.pose(state)[0])
 
     def _valid_points(self, p_c: Tensor) -> Tensor:
         x_n, _ = self._normalised(p_c)

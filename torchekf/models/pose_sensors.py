@@ -1,13 +1,21 @@
 """Position sensors on a 3-D pose T = (R, p) ∈ SE(3) (lecture "Common Observation Models").
 
-State: the body pose T (world ← body) in :class:`~torchekf.lie_spaces.SE3Space`, or the
-FIRST component of a :class:`~torchekf.lie_spaces.ProductSpace` (an IMU state, say); the
-pose is read from the first 12 entries ``[R | p]`` row-major. Jacobians are taken w.r.t.
-the pose's tangent ξ = (v, ω) with the RIGHT perturbation of the state space,
+State: the body pose T (world ← body) in one of two layouts:
 
-    T ⊕ ξ = T exp(ξ^):   R ← R exp(ω^) ≈ R (I + ω^),   p ← p + R J_l(ω) v ≈ p + R v,
+* an :class:`~torchekf.lie_spaces.SE3Space`, or the FIRST component of a
+  :class:`~torchekf.lie_spaces.ProductSpace`: the pose is read from the first 12 entries
+  ``[R | p]`` row-major, with the RIGHT perturbation of SE(3),
 
-and are zero in the columns of any further components.
+      T ⊕ ξ = T exp(ξ^):   R ← R exp(ω^) ≈ R (I + ω^),   p ← p + R J_l(ω) v ≈ p + R v;
+
+* a ``ProductSpace`` with components ``p`` (ℝ³, world frame) and ``R``
+  (:class:`~torchekf.lie_spaces.SO3Space`) anywhere in it (the quadrotor / IMU states),
+  perturbed as p ← p + δp, R ← R exp(δφ^).
+
+The models below derive their Jacobians w.r.t. the SE(3) tangent ξ = (v, ω);
+:meth:`PoseObservationModel.embed` maps them into the state's tangent. To first order
+δp = R v and δφ = ω, so ∂z/∂δp = (∂z/∂v) Rᵀ and ∂z/∂δφ = ∂z/∂ω; the columns of any
+further components are zero.
 
 * :class:`PositionSensor` (GPS / absolute position, K = 1) with the antenna at the lever
   arm ℓ in the body frame:  z = p + R ℓ.
@@ -32,7 +40,7 @@ from torch import Tensor, nn
 
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3, so3
-from torchekf.lie_spaces import ProductSpace, SE3Space, space_from_spec
+from torchekf.lie_spaces import ProductSpace, SE3Space, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, check_landmarks, gather_blocks
 
@@ -47,12 +55,23 @@ POSE_DIM = 12
 POSE_TANGENT_DIM = 6
 
 
+def _has_position_rotation(space: ProductSpace) -> bool:
+    names = space.names
+    return (
+        "p" in names
+        and "R" in names
+        and space["p"] == VectorSpace(3)
+        and isinstance(space["R"], SO3Space)
+    )
+
+
 def pose_state_space(state_space: Manifold | Mapping | None) -> Manifold:
-    """Validate a state space whose first 12 entries are an SE(3) pose.
+    """Validate a state space that holds a 3-D pose (the two layouts of the module docstring).
 
     Args:
         state_space: None (→ ``SE3Space()``), an ``SE3Space``, a ``ProductSpace`` whose
-            first component is an ``SE3Space``, or the ``spec()`` of one of those.
+            first component is an ``SE3Space``, a ``ProductSpace`` with components ``p``
+            (ℝ³) and ``R`` (SO3Space), or the ``spec()`` of one of those.
 
     Returns:
         The space.
@@ -63,11 +82,14 @@ def pose_state_space(state_space: Manifold | Mapping | None) -> Manifold:
         state_space = space_from_spec(state_space)
     if isinstance(state_space, SE3Space):
         return state_space
-    if isinstance(state_space, ProductSpace) and isinstance(state_space.components[0][1], SE3Space):
+    if isinstance(state_space, ProductSpace) and (
+        isinstance(state_space.components[0][1], SE3Space) or _has_position_rotation(state_space)
+    ):
         return state_space
     raise ValueError(
-        "state_space must be SE3Space() or a ProductSpace whose first component is "
-        f"SE3Space() (the pose), got {state_space!r}"
+        "state_space must be SE3Space(), a ProductSpace whose first component is "
+        "SE3Space() (the pose), or a ProductSpace with components 'p' (VectorSpace(3)) "
+        f"and 'R' (SO3Space()), got {state_space!r}"
     )
 
 
@@ -88,24 +110,46 @@ class PoseObservationModel(ObservationModel):
 
     def _set_state_space(self, state_space) -> None:
         self.state_space = pose_state_space(state_space)
+        space = self.state_space
+        # p/R layout: None for the SE(3)-first layout, else the two components' slices.
+        self._pr_slices = None
+        if isinstance(space, ProductSpace) and not isinstance(space.components[0][1], SE3Space):
+            self._pr_slices = (space.slices("p"), space.slices("R"))
 
     def pose(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        """R ``(*B, 3, 3)`` and p ``(*B, 3)`` from the first 12 entries of ``state``."""
+        """R ``(*B, 3, 3)`` and p ``(*B, 3)`` of ``state`` ``(*B, n)``."""
         dim = self.state_space.dim
         if not isinstance(state, Tensor) or state.shape[-1:] != (dim,):
             shape = tuple(state.shape) if isinstance(state, Tensor) else type(state).__name__
-            raise ValueError(
-                f"state must have shape (*B, {dim}) (the pose [R | p] row-major first), got {shape}"
-            )
+            layout = "[R | p] row-major first" if self._pr_slices is None else "components p, R"
+            raise ValueError(f"state must have shape (*B, {dim}) (the pose {layout}), got {shape}")
+        if self._pr_slices is not None:
+            (p_amb, _), (r_amb, _) = self._pr_slices
+            return state[..., r_amb].reshape(*state.shape[:-1], 3, 3), state[..., p_amb]
         top = state[..., :POSE_DIM].reshape(*state.shape[:-1], 3, 4)
         return top[..., :3], top[..., 3]
 
-    def embed(self, jac: Tensor) -> Tensor:
-        """Pad a pose Jacobian ``(..., 6)`` with zero columns for the other components."""
-        extra = self.state_space.tangent_dim - POSE_TANGENT_DIM
-        if extra == 0:
-            return jac
-        return torch.cat((jac, jac.new_zeros(*jac.shape[:-1], extra)), -1)
+    def embed(self, jac: Tensor, rot: Tensor) -> Tensor:
+        """Map a Jacobian w.r.t. ξ = (v, ω), ``(*B, ..., 6)``, into the state's tangent.
+
+        Args:
+            jac: ``(*B, *E, 6)``.
+            rot: R ``(*B, 3, 3)`` of the state (used by the p/R layout only).
+
+        Returns:
+            ``(*B, *E, d)``: zero columns for the components that are not the pose.
+        """
+        d = self.state_space.tangent_dim
+        if self._pr_slices is None:
+            if d == POSE_TANGENT_DIM:
+                return jac
+            return torch.cat((jac, jac.new_zeros(*jac.shape[:-1], d - POSE_TANGENT_DIM)), -1)
+        (_, p_tan), (_, r_tan) = self._pr_slices
+        rot = rot.reshape(rot.shape[:-2] + (1,) * (jac.ndim - rot.ndim) + rot.shape[-2:])
+        out = jac.new_zeros(*jac.shape[:-1], d)
+        out[..., p_tan] = jac[..., :3] @ rot.mT
+        out[..., r_tan] = jac[..., 3:]
+        return out
 
     def body_points(self, state: Tensor, points: Tensor) -> Tensor:
         """q = Rᵀ(m − p). Args: points ``(K, 3)`` or ``(*B, K, 3)``. Returns ``(*B, K, 3)``."""
@@ -179,7 +223,7 @@ class PositionSensor(PoseObservationModel):
         rot, _ = self.pose(state)
         z = self(state)
         jac = torch.cat((rot, -rot @ so3.hat(self.lever_arm)), -1)
-        jac = self.embed(jac)[..., None, :, :]
+        jac = self.embed(jac, rot)[..., None, :, :]
         if index is None:
             return z, jac
         return gather_blocks(z, index), gather_blocks(jac, index)
@@ -240,7 +284,7 @@ class LandmarkPositionSensor(PoseObservationModel):
     def jacobian(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(z (*B, K, 3), H (*B, K, 3, d))``; only the K' landmarks ``index`` when given."""
         z, jac = self.sensor_points(state, self._landmarks(index), self.extrinsic)
-        return z, self.embed(jac)
+        return z, self.embed(jac, self.pose(state)[0])
 
     def visible(self, state: Tensor) -> Tensor:
         """Landmarks within ``max_range`` (all when it is None)."""

@@ -234,7 +234,7 @@ class StereoCamera(PoseCamera):
         h_u = (fx * rows_x + s * rows_y - (z[..., 0:1] - cx) * rows_z) * inv
         h_v = (fy * rows_y - (z[..., 1:2] - cy) * rows_z) * inv
         h_d = -z[..., 2:3] * rows_z * inv
-        return z, self.embed(torch.stack((h_u, h_v, h_d), -2))
+        return z, self.embed(torch.stack((h_u, h_v, h_d), -2), self.pose(state)[0])
 
     def stereo_pixels(self, state: Tensor) -> Tensor:
         """The lecture's four-row model (u_L, v_L, u_R, v_R), ``(*B, K, 4)``.
