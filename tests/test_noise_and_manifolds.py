@@ -101,3 +101,31 @@ def test_vector_space_errors():
         VectorSpace(3, (3,))
     with pytest.raises(ValueError, match="dim must be a positive integer"):
         VectorSpace(0)
+
+
+def test_fixed_entries_keep_their_value_and_get_no_gradient():
+    cov = DiagonalCovariance([0.1, 2.0, 3.0, 0.5], fixed=[3, 1])
+    assert cov.fixed == (1, 3)
+    torch.testing.assert_close(cov.std(), torch.tensor([0.1, 2.0, 3.0, 0.5]))
+    cov.matrix().trace().backward()
+    grad = cov.log_std.grad
+    assert grad[1] == 0 and grad[3] == 0
+    torch.testing.assert_close(
+        grad[[0, 2]], 2 * torch.tensor([0.1, 3.0]) * torch.tensor([0.1, 3.0])
+    )
+    with torch.no_grad():
+        cov.log_std.fill_(0.0)  # an optimiser step on every entry
+    torch.testing.assert_close(
+        cov.std(), torch.tensor([1.0, 2.0, 1.0, 0.5]) + torch.tensor([1e-9, 0, 1e-9, 0])
+    )
+    spec = cov.spec()
+    assert spec["fixed"] == [1, 3]
+    again = covariance_from_spec(spec, 4, "Q")
+    torch.testing.assert_close(again.std(), cov.std())
+    assert again.fixed == (1, 3)
+    with pytest.raises(ValueError, match=r"Q: fixed must hold distinct indices in \[0, 4\)"):
+        covariance_from_spec({"std": [1.0] * 4, "fixed": [4]}, 4, "Q")
+    with pytest.raises(ValueError, match="fixed must hold distinct indices"):
+        DiagonalCovariance([1.0, 1.0], fixed=[0, 0])
+    with pytest.raises(ValueError, match="Q.fixed is supported by type 'diagonal' only"):
+        covariance_from_spec({"matrix": [[1.0]], "fixed": [0]}, 1, "Q")

@@ -176,3 +176,59 @@ def test_validation_and_spec():
     spec = model.spec()
     assert spec["class"] == "QuadrotorDynamics" and spec["mass"] == pytest.approx(1.5)
     assert QuadrotorDynamics(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+
+
+# --- acceleration state ------------------------------------------------------------------
+
+
+def with_acceleration(x, gen) -> torch.Tensor:
+    return torch.cat((x, torch.randn(*x.shape[:-1], 3, generator=gen)), -1)
+
+
+@pytest.mark.parametrize("inertia", ["diag", "full"])
+def test_acceleration_state_jacobians_match_autodiff_and_fd(inertia):
+    gen = torch.Generator().manual_seed(5)
+    J = J_DIAG if inertia == "diag" else full_inertia()
+    model = QuadrotorDynamics(mass=1.1, inertia=J, acceleration_state=True)
+    space = model.state_space
+    assert space.dim == 21 and space.tangent_dim == 15 and len(model.tangent_names) == 15
+    x = with_acceleration(random_state((4,), gen), gen)
+    u = random_control((4,), gen)
+    y, F = model.jacobian(x, u, DT)
+    y_ad, F_ad = generic_jacobian(model, x, u, DT)
+    torch.testing.assert_close(y, y_ad, atol=1e-12, rtol=0)
+    torch.testing.assert_close(F, F_ad, atol=1e-10, rtol=0)
+    zero = torch.zeros(4, space.tangent_dim)
+    F_fd = central_difference(lambda d: space.local(y, model(space.retract(x, d), u, DT)), zero)
+    torch.testing.assert_close(F_ad, F_fd, atol=1e-7, rtol=0)
+    assert (F[..., :, 12:] == 0).all()  # a⁺ does not depend on a
+    G_fd = central_difference(lambda c: space.local(y, model(x, c, DT)), u)
+    torch.testing.assert_close(model.control_jacobian(x, u, DT), G_fd, atol=1e-8, rtol=0)
+
+
+def test_acceleration_state_is_the_end_of_step_acceleration_and_the_rest_is_unchanged():
+    """a⁺ = −g e₃ + (ρ/m) R⁺ e₃, and p, R, v, ω evolve exactly as without the extra state;
+    its specific force R⁺ᵀ(a⁺ + g e₃) is the thrust's (ρ/m) e₃ in any attitude."""
+    gen = torch.Generator().manual_seed(6)
+    plain = QuadrotorDynamics(mass=1.3, inertia=J_DIAG)
+    model = QuadrotorDynamics(mass=1.3, inertia=J_DIAG, acceleration_state=True)
+    x = random_state((5,), gen)
+    u = random_control((5,), gen)
+    y = model(with_acceleration(x, gen), u, DT)
+    torch.testing.assert_close(y[..., :18], plain(x, u, DT), atol=0, rtol=0)
+    R_next = y[..., 3:12].reshape(5, 3, 3)
+    g_up = torch.tensor([0.0, 0.0, 9.81])
+    specific = (R_next.mT @ (y[..., 18:] + g_up)[..., None])[..., 0]
+    expected = torch.zeros(5, 3)
+    expected[:, 2] = u[:, 0] / 1.3
+    torch.testing.assert_close(specific, expected, atol=1e-12, rtol=0)
+    # The step with the acceleration read back from the state: v⁺ − v = τ a for a level
+    # hover-free start with ω = 0 (R⁺ = R).
+    level = torch.cat((level_at([0.0, 0.0, 0.0]), torch.zeros(3)))
+    out = model(level, torch.tensor([20.0, 0.0, 0.0, 0.0]), DT)
+    torch.testing.assert_close(out[12:15], DT * out[18:21], atol=1e-14, rtol=0)
+    spec = model.spec()
+    assert spec["acceleration_state"] is True
+    assert QuadrotorDynamics(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+    with pytest.raises(ValueError, match=r"state must have shape \(\*B, 21\)"):
+        model(x, u, DT)

@@ -3,7 +3,8 @@
 Two parameterisations, both returning a lower Cholesky factor ``L`` with Σ = L Lᵀ:
 
 * :class:`DiagonalCovariance` — Σ = diag(σ)², σ = σ_min + exp(s) with s the learnable
-  "log-std" (the floor σ_min keeps Σ away from singular).
+  "log-std" (the floor σ_min keeps Σ away from singular); ``fixed`` entries keep their
+  initial σ (e.g. a small known jitter on states that carry no physical noise).
 * :class:`FullCovariance` — L lower triangular with diagonal ℓ_min + exp(s_i) and free
   off-diagonal entries.
 
@@ -64,9 +65,11 @@ class DiagonalCovariance(Covariance):
         std: initial standard deviations σ, shape ``(dim,)``, all > ``min_std``.
         learnable: whether s is an ``nn.Parameter`` (else a buffer).
         min_std: the floor σ_min ≥ 0.
+        fixed: indices of entries held at their initial σ while the others are learned
+            (their gradient is zero).
     """
 
-    def __init__(self, std, *, learnable: bool = True, min_std: float = 1e-9) -> None:
+    def __init__(self, std, *, learnable: bool = True, min_std: float = 1e-9, fixed=()) -> None:
         super().__init__()
         std = _as_float_tensor(std, "std")
         if std.ndim != 1 or std.numel() == 0:
@@ -81,14 +84,20 @@ class DiagonalCovariance(Covariance):
         self.dim = std.numel()
         self.learnable = bool(learnable)
         self.min_std = float(min_std)
+        self.fixed = _fixed_indices(fixed, self.dim)
         log_std = torch.log(std - self.min_std)
         if self.learnable:
             self.log_std = nn.Parameter(log_std)
         else:
             self.register_buffer("log_std", log_std)
+        mask = torch.zeros(self.dim, dtype=torch.bool)
+        mask[list(self.fixed)] = True
+        self.register_buffer("fixed_mask", mask)
+        self.register_buffer("fixed_log_std", log_std.clone())
 
     def std(self) -> Tensor:
-        return self.min_std + torch.exp(self.log_std)
+        log_std = torch.where(self.fixed_mask, self.fixed_log_std, self.log_std)
+        return self.min_std + torch.exp(log_std)
 
     def cholesky(self) -> Tensor:
         return torch.diag_embed(self.std())
@@ -99,6 +108,7 @@ class DiagonalCovariance(Covariance):
             "std": self.std().detach().cpu().tolist(),
             "learnable": self.learnable,
             "min_std": self.min_std,
+            "fixed": list(self.fixed),
         }
 
     def extra_repr(self) -> str:
@@ -161,12 +171,25 @@ class FullCovariance(Covariance):
         return f"dim={self.dim}, learnable={self.learnable}"
 
 
+def _fixed_indices(fixed, dim: int) -> tuple[int, ...]:
+    """Validate ``fixed``: distinct integer indices in [0, dim)."""
+    try:
+        out = tuple(int(i) for i in fixed)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"fixed must be a list of integer indices, got {fixed!r}") from err
+    bad = [i for i in out if not 0 <= i < dim]
+    if bad or len(set(out)) != len(out):
+        raise ValueError(f"fixed must hold distinct indices in [0, {dim}), got {list(out)}")
+    return tuple(sorted(out))
+
+
 def covariance_from_spec(spec: dict, dim: int, name: str) -> Covariance:
     """Build a covariance module from a plain-data spec.
 
     Accepted keys: ``std`` (diagonal) or ``matrix`` (full), ``type`` (``diagonal`` /
     ``full``; inferred when absent), ``learnable`` (default true), ``min_std`` /
-    ``min_diag``. Exported specs carry both ``std`` and ``matrix``; ``type`` decides.
+    ``min_diag``, ``fixed`` (diagonal only: indices of σ that are not learned). Exported
+    specs carry both ``std`` and ``matrix``; ``type`` decides.
 
     Args:
         spec: the mapping.
@@ -175,7 +198,7 @@ def covariance_from_spec(spec: dict, dim: int, name: str) -> Covariance:
     """
     if not isinstance(spec, dict):
         raise TypeError(f"{name} must be a mapping with 'std' or 'matrix', got {spec!r}")
-    allowed = {"type", "std", "matrix", "learnable", "min_std", "min_diag"}
+    allowed = {"type", "std", "matrix", "learnable", "min_std", "min_diag", "fixed"}
     unknown = set(spec) - allowed
     if unknown:
         raise ValueError(f"unknown key(s) {sorted(unknown)} in {name}; allowed: {sorted(allowed)}")
@@ -184,12 +207,20 @@ def covariance_from_spec(spec: dict, dim: int, name: str) -> Covariance:
     if kind == "diagonal":
         if "std" not in spec:
             raise ValueError(f"{name}: type 'diagonal' needs 'std'")
-        cov = DiagonalCovariance(
-            spec["std"], learnable=learnable, min_std=float(spec.get("min_std", 1e-9))
-        )
+        try:
+            cov = DiagonalCovariance(
+                spec["std"],
+                learnable=learnable,
+                min_std=float(spec.get("min_std", 1e-9)),
+                fixed=spec.get("fixed", ()),
+            )
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from err
     elif kind == "full":
         if "matrix" not in spec:
             raise ValueError(f"{name}: type 'full' needs 'matrix'")
+        if spec.get("fixed"):
+            raise ValueError(f"{name}.fixed is supported by type 'diagonal' only")
         cov = FullCovariance(
             spec["matrix"], learnable=learnable, min_diag=float(spec.get("min_diag", 1e-9))
         )

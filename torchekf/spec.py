@@ -49,6 +49,7 @@ from torchekf.models import (
     QuadrotorDynamics,
     QuaternionKinematics,
     RadialPinholeCamera,
+    RandomWalkStates,
     RangeAzimuthElevationLidar,
     RangeAzimuthLidar,
     RangeBearingSensor,
@@ -149,6 +150,7 @@ MOTION_MODELS: dict[str, type] = {
     "SE3Odometry": SE3Odometry,
     "QuadrotorDynamics": QuadrotorDynamics,
     "RigidBodyDynamics": RigidBodyDynamics,
+    "RandomWalkStates": RandomWalkStates,
 }
 OBSERVATION_MODELS: dict[str, type] = {
     "PinholeDepthCamera": PinholeDepthCamera,
@@ -176,7 +178,11 @@ def _import_class(name: str, path: str) -> type:
         raise ConfigError(f"{path}.class {name!r} cannot be imported: {err}") from err
 
 
-def _build_model(spec, path: str, registry: dict[str, type], base: type, base_dir):
+def _build_model(
+    spec, path: str, registry: dict[str, type], base: type, base_dir, state_space=None
+):
+    """Build one model; ``state_space`` (the motion model's) is passed to a constructor
+    that takes a ``state_space`` argument when the spec does not set one."""
     if not isinstance(spec, dict) or "class" not in spec:
         raise ConfigError(f"{path} must be a mapping with a 'class' key, got {spec!r}")
     name = spec["class"]
@@ -188,6 +194,11 @@ def _build_model(spec, path: str, registry: dict[str, type], base: type, base_di
         spec["landmarks"] = _landmarks(spec["landmarks"], f"{path}.landmarks")
     if isinstance(spec.get("extrinsic"), dict):
         spec["extrinsic"] = _extrinsic(spec["extrinsic"], f"{path}.extrinsic", base_dir)
+    if base is MotionModel and isinstance(spec.get("base"), dict):
+        spec["base"] = _build_model(spec["base"], f"{path}.base", registry, base, base_dir)
+    if state_space is not None and "state_space" not in spec:
+        if "state_space" in inspect.signature(cls).parameters:
+            spec["state_space"] = state_space
     return _from_signature(cls, spec, path)
 
 
@@ -240,7 +251,12 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         path = f"filter.sensors.{name}"
         check_keys(sensor, path, {"model", "noise"}, {"model", "noise"})
         model = _build_model(
-            sensor["model"], f"{path}.model", OBSERVATION_MODELS, ObservationModel, base_dir
+            sensor["model"],
+            f"{path}.model",
+            OBSERVATION_MODELS,
+            ObservationModel,
+            base_dir,
+            state_space=motion.state_space,
         )
         sensors[name] = model
         noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")

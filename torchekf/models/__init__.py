@@ -17,6 +17,7 @@ from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObserva
 from torchekf.models.pose_dynamics import RigidBodyDynamics
 from torchekf.models.pose_sensors import LandmarkPositionSensor, PositionSensor
 from torchekf.models.quadrotor import QuadrotorDynamics
+from torchekf.models.random_walk import RandomWalkStates
 from torchekf.models.range_bearing import BearingSensor, RangeBearingSensor, RangeSensor
 from torchekf.models.rigid_body import (
     PoseKinematics,
@@ -49,6 +50,7 @@ __all__ = [
     "RadialPinholeCamera",
     "RangeAzimuthElevationLidar",
     "RangeAzimuthLidar",
+    "RandomWalkStates",
     "RangeBearingSensor",
     "RangeSensor",
     "RigidBodyDynamics",

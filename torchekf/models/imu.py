@@ -115,6 +115,7 @@ class IMU(ObservationModel):
             raise ValueError(f"state_space must be a ProductSpace, got {state_space!r}")
         self.state_space = state_space
         self.measurement_space = VectorSpace(6)
+        self.measurement_names = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
         self.num_landmarks = 1
         names = state_space.names
         accel = accel if accel is not None else ("a" if "a" in names else None)

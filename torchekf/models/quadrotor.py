@@ -23,6 +23,16 @@ start of the step — explicit, so one step of the analytic Jacobian is exact):
 
 so a free fall (ρ = 0) from rest gives p_z(t) = p_z(0) − g t²/2 exactly at every step.
 
+With ``acceleration_state=True`` the state carries a fifth component ``a`` ∈ ℝ³ (21
+entries, tangent 15): the world-frame acceleration at the END of the step, with the
+thrust of the step still held (zero-order hold),
+
+    a⁺ = −g e₃ + (ρ / m) R⁺ e₃,
+
+which an accelerometer sampled at t_{k+1} measures (:class:`~torchekf.models.imu.IMU`
+reads it: R⁺ᵀ(a⁺ + g e₃) = (ρ / m) e₃, the thrust's specific force). a⁺ is a function
+of the rest of the state and the control, so its column of F is zero.
+
 Jacobian (right perturbation on R, additive on p, v, ω; :meth:`QuadrotorDynamics.jacobian`
 is analytic and equals the generic autodiff path of :class:`MotionModel`). With
 c = ρ / m and R exp(δφ^) e₃ ≈ R e₃ − R e₃^ δφ:
@@ -31,9 +41,10 @@ c = ρ / m and R exp(δφ^) e₃ ≈ R e₃ − R e₃^ δφ:
     ∂v⁺/∂(δφ, δv)     = (−τ_s c R e₃^, I)
     ∂φ⁺/∂(δφ, δω)     = (exp(−τ_s ω^), τ_s J_r(τ_s ω))
     ∂ω⁺/∂δω           = I − τ_s J⁻¹(ω^ J − (Jω)^)
+    ∂a⁺/∂(δφ, δω)     = (−c R (E e₃)^, −τ_s c R⁺ e₃^ J_r(τ_s ω)),   E = exp(τ_s ω^)
 
 and the control Jacobian G = ∂x⁺/∂u: ∂p⁺/∂ρ = ½ τ_s² R e₃ / m, ∂v⁺/∂ρ = τ_s R e₃ / m,
-∂ω⁺/∂τ = τ_s J⁻¹ (R does not depend on u).
+∂a⁺/∂ρ = R⁺ e₃ / m, ∂ω⁺/∂τ = τ_s J⁻¹ (R does not depend on u).
 """
 
 from __future__ import annotations
@@ -64,11 +75,20 @@ QUADROTOR_TANGENT_NAMES = (
 )
 
 
-def quadrotor_state_space() -> ProductSpace:
-    """``ProductSpace([("p", ℝ³), ("R", SO3Space()), ("v", ℝ³), ("omega", ℝ³)])``."""
-    return ProductSpace(
-        [("p", VectorSpace(3)), ("R", SO3Space()), ("v", VectorSpace(3)), ("omega", VectorSpace(3))]
-    )
+ACCELERATION_TANGENT_NAMES = ("a_x", "a_y", "a_z")
+
+
+def quadrotor_state_space(acceleration_state: bool = False) -> ProductSpace:
+    """``ProductSpace([("p", ℝ³), ("R", SO3Space()), ("v", ℝ³), ("omega", ℝ³)])``.
+
+    Args:
+        acceleration_state: append ``("a", ℝ³)``, the world-frame acceleration.
+    """
+    v3 = VectorSpace(3)
+    parts = [("p", v3), ("R", SO3Space()), ("v", v3), ("omega", v3)]
+    if acceleration_state:
+        parts.append(("a", v3))
+    return ProductSpace(parts)
 
 
 def positive_scalar(value, name: str) -> Tensor:
@@ -158,8 +178,10 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         gravity: g (m/s², default 9.81), acting along −e₃ of the z-up world.
         learn_mass: make m learnable (stored as ``log_mass``).
         learn_inertia: make diag J learnable (stored as ``log_inertia``; diagonal J only).
+        acceleration_state: carry the acceleration ``a`` as a state (module docstring).
 
-    State ``(*B, 18)`` = (p, R row-major, v, ω); control ``(*B, 4)`` = (ρ, τ).
+    State ``(*B, 18)`` = (p, R row-major, v, ω), or ``(*B, 21)`` with a; control
+    ``(*B, 4)`` = (ρ, τ).
     """
 
     def __init__(
@@ -169,20 +191,26 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         gravity: float = 9.81,
         learn_mass: bool = False,
         learn_inertia: bool = False,
+        acceleration_state: bool = False,
     ) -> None:
         super().__init__()
-        self.state_space = quadrotor_state_space()
+        self.acceleration_state = bool(acceleration_state)
+        self.state_space = quadrotor_state_space(self.acceleration_state)
         self.control_dim = 4
-        self.tangent_names = QUADROTOR_TANGENT_NAMES
+        self.tangent_names = QUADROTOR_TANGENT_NAMES + (
+            ACCELERATION_TANGENT_NAMES if self.acceleration_state else ()
+        )
         self.position_indices = (0, 1, 2)
         self.gravity = float(positive_scalar(gravity, "gravity"))
         self._set_mass_inertia(mass, inertia, learn_mass, learn_inertia)
 
     def _parts(self, state: Tensor, control: Tensor):
-        _check(state, 18, "state", "(p, R row-major, v, ω)")
+        n = self.state_space.dim
+        parts = "(p, R row-major, v, ω, a)" if self.acceleration_state else "(p, R row-major, v, ω)"
+        _check(state, n, "state", parts)
         _check(control, 4, "control", "(thrust ρ, torque τ)")
         batch = torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
-        state = state.expand(*batch, 18)
+        state = state.expand(*batch, n)
         control = control.expand(*batch, 4)
         p, r, v, w = state[..., :3], state[..., 3:12], state[..., 12:15], state[..., 15:18]
         R = r.reshape(*batch, 3, 3)
@@ -202,17 +230,23 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         return (self.inertia_inverse().to(w.dtype) @ rhs[..., None])[..., 0]
 
     def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
-        """x⁺. Args: state ``(*B, 18)``, control ``(*B, 4)``, dt τ_s. Returns ``(*B, 18)``."""
+        """x⁺. Args: state ``(*B, n)``, control ``(*B, 4)``, dt τ_s. Returns ``(*B, n)``.
+
+        n = 18, or 21 with ``acceleration_state``.
+        """
         batch, p, R, v, w, rho, torque = self._parts(state, control)
         a, _ = self._accel(R, rho)
         p_next = p + dt * v + 0.5 * dt * dt * a
         v_next = v + dt * a
         R_next = R @ so3.exp(dt * w)
         w_next = w + dt * self._angular_accel(w, torque)
-        return torch.cat((p_next, R_next.reshape(*batch, 9), v_next, w_next), -1)
+        parts = [p_next, R_next.reshape(*batch, 9), v_next, w_next]
+        if self.acceleration_state:
+            parts.append(self._accel(R_next, rho)[0])
+        return torch.cat(parts, -1)
 
     def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
-        """``(x⁺ (*B, 18), F (*B, 12, 12))``, analytic (module docstring)."""
+        """``(x⁺ (*B, n), F (*B, d, d))``, analytic (module docstring); d = 12 or 15."""
         nxt = self.forward(state, control, dt)
         batch, p, R, v, w, rho, torque = self._parts(state, control)
         eye = torch.eye(3, dtype=state.dtype, device=state.device).expand(*batch, 3, 3)
@@ -222,7 +256,8 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         J = self.inertia.to(state.dtype)
         Jw = (J @ w[..., None])[..., 0]
         dcross = so3.hat(w) @ J - so3.hat(Jw)
-        F = state.new_zeros(*batch, 12, 12)
+        d = self.state_space.tangent_dim
+        F = state.new_zeros(*batch, d, d)
         F[..., 0:3, 0:3] = eye
         F[..., 0:3, 3:6] = 0.5 * dt * dt * dadphi
         F[..., 0:3, 6:9] = dt * eye
@@ -231,15 +266,22 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         F[..., 6:9, 3:6] = dt * dadphi
         F[..., 6:9, 6:9] = eye
         F[..., 9:12, 9:12] = eye - dt * self.inertia_inverse().to(state.dtype) @ dcross
+        if self.acceleration_state:
+            E = so3.exp(dt * w)
+            R_next = R @ E
+            F[..., 12:15, 3:6] = -c * (R @ so3.hat(E[..., :, 2]))
+            F[..., 12:15, 9:12] = -dt * c * (R_next @ so3.hat(e3)) @ so3.right_jacobian(dt * w)
         return nxt, F
 
     def control_jacobian(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
-        """G = ∂x⁺/∂u in the tangent at x⁺, shape ``(*B, 12, 4)``."""
+        """G = ∂x⁺/∂u in the tangent at x⁺, shape ``(*B, d, 4)``."""
         batch, p, R, v, w, rho, torque = self._parts(state, control)
         z_body = R[..., :, 2] / self.mass
-        G = state.new_zeros(*batch, 12, 4)
+        G = state.new_zeros(*batch, self.state_space.tangent_dim, 4)
         G[..., 0:3, 0] = 0.5 * dt * dt * z_body
         G[..., 6:9, 0] = dt * z_body
+        if self.acceleration_state:
+            G[..., 12:15, 0] = (R @ so3.exp(dt * w))[..., :, 2] / self.mass
         Jinv = self.inertia_inverse().to(state.dtype)
         G[..., 9:12, 1:4] = dt * Jinv.expand(*batch, 3, 3)
         return G
@@ -256,4 +298,5 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
             "gravity": self.gravity,
             "learn_mass": self.learn_mass,
             "learn_inertia": self.learn_inertia,
+            "acceleration_state": self.acceleration_state,
         }
