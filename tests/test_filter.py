@@ -244,8 +244,10 @@ def test_compact_update_equals_full_update():
         mean, cov = a.mean, a.cov
 
 
-def test_joint_update_equals_sequential_updates_when_linear():
-    """With a linear H the joint block update equals sequential updates exactly."""
+@pytest.mark.parametrize("form", ["auto", "information", "covariance"])
+def test_joint_update_equals_sequential_updates_when_linear(form):
+    """With a linear H the joint block update equals sequential updates exactly (K·m = 6
+    > d = 4: "auto" is the information form here)."""
     h = torch.tensor([[1.0, 0.0, 0.5, 0.0], [0.0, 1.0, 0.0, -0.2]])
     obs = FunctionObservationModel(
         lambda x: torch.stack((h @ x, 2.0 * h @ x, h @ x - 1.0)), VectorSpace(4), VectorSpace(2), 3
@@ -257,7 +259,7 @@ def test_joint_update_equals_sequential_updates_when_linear():
     R = torch.tensor([[0.3, 0.1], [0.1, 0.4]])
     z = torch.randn(2, 3, 2, generator=gen)
     mask = torch.tensor([[True, False, True], [True, True, True]])
-    joint = update(x, P, obs, torch.linalg.cholesky(R), z, mask)
+    joint = update(x, P, obs, torch.linalg.cholesky(R), z, mask, form=form)
     blocks = (h, 2.0 * h, h)
     offsets = (0.0, 0.0, -1.0)
     for b in range(2):
@@ -280,10 +282,45 @@ def test_joint_update_equals_sequential_updates_when_linear():
     torch.testing.assert_close(joint.count, torch.tensor([4.0, 6.0]))
 
 
+def test_covariance_and_information_forms_agree_with_masks_and_gradients():
+    """Both update forms over a 10-step camera run (landmarks in and out of view, a
+    sample with no measurement at a step): identical beliefs, likelihoods, NIS and
+    innovation covariances, and identical gradients w.r.t. Q, R and the intrinsics."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3, steps=10, seed=5)
+    mask = data["mask_camera"].clone()
+    mask[1, 4] = False
+    cam = ekf.sensors["camera"]
+    outs, grads = {}, {}
+    for form in ("information", "covariance"):
+        ekf.zero_grad()
+        chol = ekf.measurement_noise["camera"].cholesky()
+        mean, cov, total, steps = data["initial_mean"], data["initial_cov"], 0.0, []
+        for t in range(10):
+            q = ekf.process_noise.matrix()
+            mean, cov = predict(mean, cov, ekf.motion, q, data["controls"][:, t], 0.1)
+            res = update(mean, cov, cam, chol, data["meas_camera"][:, t], mask[:, t], form=form)
+            mean, cov = res.mean, res.cov
+            total = total + res.log_likelihood.sum()
+            steps.append(res)
+        total.backward()
+        outs[form] = steps
+        grads[form] = {n: p.grad.clone() for n, p in ekf.named_parameters()}
+    assert mask.sum(-1).max() * 3 > 3 and (mask.sum(-1) == 0).any()  # both regimes of "auto"
+    for a, b in zip(outs["information"], outs["covariance"]):
+        for name in ("mean", "cov", "log_likelihood", "nis", "count", "innovation_cov"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=1e-10)
+    for name, g in grads["information"].items():
+        torch.testing.assert_close(g, grads["covariance"][name], rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="form must be 'auto', 'information' or 'covariance'"):
+        update(mean, cov, cam, chol, data["meas_camera"][:, 0], form="joseph")
+
+
 # ---------------------------------------------------------------- gradients
 
 
-def test_gradcheck_through_predict_and_update_wrt_q_r_intrinsics():
+@pytest.mark.parametrize("form", ["information", "covariance"])
+def test_gradcheck_through_predict_and_update_wrt_q_r_intrinsics(form):
     ekf = camera_filter(num_landmarks=8)
     data = camera_data(ekf, batch=2, steps=3, seed=1)
     cam = ekf.sensors["camera"]
@@ -301,7 +338,13 @@ def test_gradcheck_through_predict_and_update_wrt_q_r_intrinsics():
         for t in range(3):
             mean, cov = predict(mean, cov, ekf.motion, q, data["controls"][:, t], 0.1)
             res = update(
-                mean, cov, cam, chol_r, data["meas_camera"][:, t], data["mask_camera"][:, t]
+                mean,
+                cov,
+                cam,
+                chol_r,
+                data["meas_camera"][:, t],
+                data["mask_camera"][:, t],
+                form=form,
             )
             mean, cov = res.mean, res.cov
             total = total + res.log_likelihood.sum()

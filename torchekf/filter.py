@@ -23,9 +23,20 @@ lemma and Woodbury):
     log det S = Σ_i m_i log det R + log det A,     yᵀ S⁻¹ y = Σ_i m_i ‖ỹ_i‖² − ‖c‖²
     log p(y)  = −½ (yᵀ S⁻¹ y + log det S + M log 2π),  M = m · Σ_i m_i.
 
-Masked measurements (missing, NaN, out of view, behind the camera) enter with m_i = 0;
-shapes stay fixed and nothing becomes NaN. Residuals go through the measurement
-space's ``local`` (angles wrap).
+When the measured scalars of a step are fewer than the state's tangent dimension
+(M = K'·m < d: an IMU or a GPS on a 21-dimensional state) :func:`update` uses the
+*covariance form* instead, which factors only the M × M innovation covariance:
+
+    S = H P Hᵀ + blockdiag(R) = L_S L_Sᵀ,   K = P Hᵀ S⁻¹,   δ = K y,
+    P⁺ = (I − K H) P (I − K H)ᵀ + K blockdiag(R) Kᵀ      (Joseph form: PSD for PSD P)
+    log p(y) = −½ (‖L_S⁻¹ y‖² + log det S + M log 2π).
+
+The two forms are the same update (tests check it to 1e-10); each is the cheaper one in
+its regime (``update(form=...)`` forces one).
+
+Masked measurements (missing, NaN, out of view, behind the camera) enter with m_i = 0
+(H_i = 0, y_i = 0, and their log det R is removed from log det S); shapes stay fixed and
+nothing becomes NaN. Residuals go through the measurement space's ``local`` (angles wrap).
 """
 
 from __future__ import annotations
@@ -134,6 +145,7 @@ def update(
     *,
     return_innovation_cov: bool = True,
     compact: bool = True,
+    form: str = "auto",
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (square-root information form).
 
@@ -149,10 +161,15 @@ def update(
         return_innovation_cov: also return the per-block S_i (costs a little).
         compact: evaluate the model only at the measured blocks (exact: unmeasured
             blocks contribute nothing); False evaluates all K.
+        form: ``"information"`` (square-root information form), ``"covariance"``
+            (Joseph form) or ``"auto"``: covariance when K'·m < d, else information (see
+            the module docstring; both give the same result).
 
     Returns:
         :class:`UpdateResult`.
     """
+    if form not in ("auto", "information", "covariance"):
+        raise ValueError(f"form must be 'auto', 'information' or 'covariance', got {form!r}")
     batch = mean.shape[0]
     d = model.state_space.tangent_dim
     _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
@@ -162,12 +179,13 @@ def update(
     if mask is not None:
         present = present & mask
     num_blocks = present.shape[-1]
+    if not bool(present.any()):
+        # Nothing measured at this step in any sample (e.g. a slower sensor's off-steps).
+        return _no_update(mean, cov, measurement, return_innovation_cov)
     index = None
     if compact and num_blocks > 1:
         # Only the measured landmarks of this step enter: K' = the most any sample has.
         kept = int(present.sum(-1).max())
-        if kept == 0:
-            return _no_update(mean, cov, measurement, return_innovation_cov)
         if kept < num_blocks:
             index = torch.argsort(present.to(torch.int8), dim=-1, descending=True, stable=True)
             index = index[:, :kept]
@@ -181,41 +199,90 @@ def update(
     z = torch.where(used[..., None], measurement, pred.detach())
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
-
-    chol_p = _cholesky(cov, "the predicted covariance P")
-    # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
-    eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
-    inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
-    white_y = torch.einsum("ij,bkj->bki", inv_chol_r, innov)
-    white_h = torch.einsum("ij,bkjd->bkid", inv_chol_r, jac) * weight[..., None, None]
-    g = white_h.reshape(mean.shape[0], -1, d) @ chol_p
-    eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
-    info = symmetrize(eye + g.mT @ g)
-    chol_a = _cholesky(info, "I + GᵀG")
-    b = (g.mT @ white_y.reshape(mean.shape[0], -1, 1))[..., 0]
-    c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
-    w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
-    delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
-    new_cov = w_t.mT @ w_t
-    new_mean = model.state_space.normalize(model.state_space.retract(mean, delta))
-
     blocks = weight.sum(-1)
-    nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
-    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
-    logdet_s = blocks * logdet_r + 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
     count = blocks * m
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    if form == "covariance" or (form == "auto" and innov.shape[1] * m < d):
+        new_delta, new_cov, nis, logdet_s = _covariance_form(cov, jac, innov, weight, noise_chol)
+        logdet_s = logdet_s - (innov.shape[1] - blocks) * logdet_r
+    else:
+        new_delta, new_cov, nis, logdet_s = _information_form(cov, jac, innov, weight, noise_chol)
+        logdet_s = logdet_s + blocks * logdet_r
+    new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
 
     innov_cov = None
     if return_innovation_cov:
-        hp = torch.einsum("bkmd,bde->bkme", jac, chol_p)
-        innov_cov = symmetrize(hp @ hp.mT + noise_chol @ noise_chol.mT) * weight[..., None, None]
+        hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac)
+        innov_cov = symmetrize(hph + noise_chol @ noise_chol.mT) * weight[..., None, None]
     if index is not None:
         innov = _scatter_blocks(innov, index, num_blocks)
         used = _scatter_blocks(used, index, num_blocks)
         if innov_cov is not None:
             innov_cov = _scatter_blocks(innov_cov, index, num_blocks)
     return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used)
+
+
+def _information_form(
+    cov: Tensor, jac: Tensor, innov: Tensor, weight: Tensor, noise_chol: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Square-root information update (module docstring).
+
+    Args: cov P ``(B, d, d)``, jac H ``(B, K, m, d)``, innov y ``(B, K, m)`` (0 where
+    unused), weight m_i ``(B, K)``, noise_chol L_R ``(m, m)``.
+
+    Returns:
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det A (B,))`` — add Σ m_i log det R
+        to the last for log det S.
+    """
+    batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
+    chol_p = _cholesky(cov, "the predicted covariance P")
+    # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
+    eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
+    inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
+    white_y = torch.einsum("ij,bkj->bki", inv_chol_r, innov)
+    white_h = torch.einsum("ij,bkjd->bkid", inv_chol_r, jac) * weight[..., None, None]
+    g = white_h.reshape(batch, -1, d) @ chol_p
+    eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
+    info = symmetrize(eye + g.mT @ g)
+    chol_a = _cholesky(info, "I + GᵀG")
+    b = (g.mT @ white_y.reshape(batch, -1, 1))[..., 0]
+    c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
+    w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
+    delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
+    nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
+    logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return delta, w_t.mT @ w_t, nis, logdet_a
+
+
+def _covariance_form(
+    cov: Tensor, jac: Tensor, innov: Tensor, weight: Tensor, noise_chol: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Joseph-form update with the stacked K·m innovation (module docstring).
+
+    Args: as :func:`_information_form`.
+
+    Returns:
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))`` where S includes R for
+        the unused blocks too — subtract their log det R.
+    """
+    batch, k, m = innov.shape
+    d = cov.shape[-1]
+    h = (jac * weight[..., None, None]).reshape(batch, k * m, d)
+    y = innov.reshape(batch, k * m, 1)
+    eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
+    noise = torch.kron(eye_k, noise_chol @ noise_chol.mT)
+    ph = cov @ h.mT
+    chol_s = _cholesky(symmetrize(h @ ph + noise), "the innovation covariance S")
+    white_y = torch.linalg.solve_triangular(chol_s, y, upper=False)
+    # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ
+    gain_t = torch.cholesky_solve(ph.mT, chol_s)
+    delta = (gain_t.mT @ y)[..., 0]
+    a = torch.eye(d, dtype=cov.dtype, device=cov.device) - gain_t.mT @ h
+    new_cov = symmetrize(a @ cov @ a.mT + gain_t.mT @ noise @ gain_t)
+    nis = white_y.pow(2).sum((-1, -2))
+    logdet_s = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return delta, new_cov, nis, logdet_s
 
 
 def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:

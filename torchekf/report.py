@@ -18,22 +18,33 @@ def _names(obj, attr: str, count: int) -> list[str]:
     )
 
 
+def _std_entries(prefix: str, names: list[str], noise) -> list[tuple[str, float]]:
+    """``(prefix.std[name], σ)`` pairs; entries held fixed are marked ``(fixed)``."""
+    fixed = set(getattr(noise, "fixed", ()))
+    return [
+        (f"{prefix}.std[{name}]" + (" (fixed)" if i in fixed else ""), value)
+        for i, (name, value) in enumerate(zip(names, noise.std().tolist()))
+    ]
+
+
 @torch.no_grad()
 def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
     """The values people tune: noise standard deviations, intrinsics, geometry.
 
     Returns:
-        name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``,
+        name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``
+        (σ that are not learned, ``fixed`` in the covariance, end in `` (fixed)``),
         ``stereo.baseline`` (a stereo camera's baseline b in meters), ``motion.wheelbase``.
     """
     out: dict[str, float] = {}
     q_names = _names(ekf.motion, "tangent_names", ekf.tangent_dim)
-    for name, value in zip(q_names, ekf.process_noise.std().tolist()):
-        out[f"Q.std[{name}]"] = value
+    for key, value in _std_entries("Q", q_names, ekf.process_noise):
+        out[key] = value
     for sensor, noise in ekf.measurement_noise.items():
         model = ekf.sensors[sensor]
-        for name, value in zip(_names(model, "measurement_names", noise.dim), noise.std().tolist()):
-            out[f"R.{sensor}.std[{name}]"] = value
+        names = _names(model, "measurement_names", noise.dim)
+        for key, value in _std_entries(f"R.{sensor}", names, noise):
+            out[key] = value
         if hasattr(model, "intrinsics"):
             for key, value in model.intrinsics.spec().items():
                 out[f"{sensor}.{key}"] = value
