@@ -229,26 +229,33 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         rhs = torque - torch.linalg.cross(w, Jw)
         return (self.inertia_inverse().to(w.dtype) @ rhs[..., None])[..., 0]
 
+    def _step(self, state: Tensor, control: Tensor, dt: float):
+        """x⁺ and the terms its Jacobians reuse: (x⁺, parts, E = exp(τ_s ω^), R⁺)."""
+        parts = self._parts(state, control)
+        batch, p, R, v, w, rho, torque = parts
+        a, _ = self._accel(R, rho)
+        E = so3.exp(dt * w)
+        R_next = R @ E
+        out = [
+            p + dt * v + 0.5 * dt * dt * a,
+            R_next.reshape(*batch, 9),
+            v + dt * a,
+            w + dt * self._angular_accel(w, torque),
+        ]
+        if self.acceleration_state:
+            out.append(self._accel(R_next, rho)[0])
+        return torch.cat(out, -1), parts, E, R_next
+
     def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
         """x⁺. Args: state ``(*B, n)``, control ``(*B, 4)``, dt τ_s. Returns ``(*B, n)``.
 
         n = 18, or 21 with ``acceleration_state``.
         """
-        batch, p, R, v, w, rho, torque = self._parts(state, control)
-        a, _ = self._accel(R, rho)
-        p_next = p + dt * v + 0.5 * dt * dt * a
-        v_next = v + dt * a
-        R_next = R @ so3.exp(dt * w)
-        w_next = w + dt * self._angular_accel(w, torque)
-        parts = [p_next, R_next.reshape(*batch, 9), v_next, w_next]
-        if self.acceleration_state:
-            parts.append(self._accel(R_next, rho)[0])
-        return torch.cat(parts, -1)
+        return self._step(state, control, dt)[0]
 
     def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
         """``(x⁺ (*B, n), F (*B, d, d))``, analytic (module docstring); d = 12 or 15."""
-        nxt = self.forward(state, control, dt)
-        batch, p, R, v, w, rho, torque = self._parts(state, control)
+        nxt, (batch, p, R, v, w, rho, torque), E, R_next = self._step(state, control, dt)
         eye = torch.eye(3, dtype=state.dtype, device=state.device).expand(*batch, 3, 3)
         c = (rho / self.mass)[..., None, None]
         e3 = torch.tensor([0.0, 0.0, 1.0], dtype=state.dtype, device=state.device)
@@ -256,21 +263,20 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
         J = self.inertia.to(state.dtype)
         Jw = (J @ w[..., None])[..., 0]
         dcross = so3.hat(w) @ J - so3.hat(Jw)
+        jr = so3.right_jacobian(dt * w)
         d = self.state_space.tangent_dim
         F = state.new_zeros(*batch, d, d)
         F[..., 0:3, 0:3] = eye
         F[..., 0:3, 3:6] = 0.5 * dt * dt * dadphi
         F[..., 0:3, 6:9] = dt * eye
-        F[..., 3:6, 3:6] = so3.exp(-dt * w)
-        F[..., 3:6, 9:12] = dt * so3.right_jacobian(dt * w)
+        F[..., 3:6, 3:6] = E.mT  # exp(−τ_s ω^)
+        F[..., 3:6, 9:12] = dt * jr
         F[..., 6:9, 3:6] = dt * dadphi
         F[..., 6:9, 6:9] = eye
         F[..., 9:12, 9:12] = eye - dt * self.inertia_inverse().to(state.dtype) @ dcross
         if self.acceleration_state:
-            E = so3.exp(dt * w)
-            R_next = R @ E
             F[..., 12:15, 3:6] = -c * (R @ so3.hat(E[..., :, 2]))
-            F[..., 12:15, 9:12] = -dt * c * (R_next @ so3.hat(e3)) @ so3.right_jacobian(dt * w)
+            F[..., 12:15, 9:12] = -dt * c * (R_next @ so3.hat(e3)) @ jr
         return nxt, F
 
     def control_jacobian(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
