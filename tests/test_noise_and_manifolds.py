@@ -129,3 +129,14 @@ def test_fixed_entries_keep_their_value_and_get_no_gradient():
         DiagonalCovariance([1.0, 1.0], fixed=[0, 0])
     with pytest.raises(ValueError, match="Q.fixed is supported by type 'diagonal' only"):
         covariance_from_spec({"matrix": [[1.0]], "fixed": [0]}, 1, "Q")
+
+
+def test_full_covariance_off_diagonal_parameters_are_scale_free():
+    """N = L_ij / L_ii does not change when the variables change units (Σ → D Σ D)."""
+    a = torch.tensor([[2.0, 0.3, 0.1], [0.3, 1.0, -0.2], [0.1, -0.2, 0.5]])
+    d = torch.diag(torch.tensor([1e-3, 10.0, 0.2]))
+    base, scaled = FullCovariance(a), FullCovariance(d @ a @ d)
+    torch.testing.assert_close(scaled.lower, base.lower, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(scaled.matrix(), d @ a @ d, rtol=1e-12, atol=1e-18)
+    L = torch.linalg.cholesky(a)
+    torch.testing.assert_close(base.lower, torch.tril(L / L.diagonal()[:, None], -1))

@@ -5,8 +5,10 @@ Two parameterisations, both returning a lower Cholesky factor ``L`` with Σ = L 
 * :class:`DiagonalCovariance` — Σ = diag(σ)², σ = σ_min + exp(s) with s the learnable
   "log-std" (the floor σ_min keeps Σ away from singular); ``fixed`` entries keep their
   initial σ (e.g. a small known jitter on states that carry no physical noise).
-* :class:`FullCovariance` — L lower triangular with diagonal ℓ_min + exp(s_i) and free
-  off-diagonal entries.
+* :class:`FullCovariance` — L = diag(ℓ)(I + N), ℓ_i = ℓ_min + exp(s_i), N strictly
+  lower triangular and free: the off-diagonal parameters N_ij = L_ij / L_ii are
+  dimensionless (O(correlation)) whatever the units of the state, so an optimiser sees
+  parameters of one scale.
 
 Learned values are reported as standard deviations (what people tune) and as full
 matrices (what deployed filters read).
@@ -116,7 +118,7 @@ class DiagonalCovariance(Covariance):
 
 
 class FullCovariance(Covariance):
-    """Full covariance Σ = L Lᵀ, L lower triangular with diagonal ℓ_min + exp(s).
+    """Full covariance Σ = L Lᵀ, L = diag(ℓ)(I + N), ℓ = ℓ_min + exp(s), N strictly lower.
 
     Args:
         matrix: initial covariance, shape ``(dim, dim)``, symmetric positive definite.
@@ -146,7 +148,7 @@ class FullCovariance(Covariance):
         self.learnable = bool(learnable)
         self.min_diag = float(min_diag)
         log_diag = torch.log(chol.diagonal() - self.min_diag)
-        lower = torch.tril(chol, -1)
+        lower = torch.tril(chol / chol.diagonal()[:, None], -1)
         if self.learnable:
             self.log_diag = nn.Parameter(log_diag)
             self.lower = nn.Parameter(lower)
@@ -155,9 +157,9 @@ class FullCovariance(Covariance):
             self.register_buffer("lower", lower)
 
     def cholesky(self) -> Tensor:
-        return torch.tril(self.lower, -1) + torch.diag_embed(
-            self.min_diag + torch.exp(self.log_diag)
-        )
+        diag = self.min_diag + torch.exp(self.log_diag)
+        eye = torch.eye(self.dim, dtype=diag.dtype, device=diag.device)
+        return diag[:, None] * (torch.tril(self.lower, -1) + eye)
 
     def spec(self) -> dict:
         return {

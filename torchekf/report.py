@@ -7,6 +7,7 @@ from collections.abc import Mapping
 import torch
 
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
+from torchekf.noise import FullCovariance
 
 __all__ = ["parameter_values", "format_table", "position_rmse", "nis_ratio"]
 
@@ -19,12 +20,20 @@ def _names(obj, attr: str, count: int) -> list[str]:
 
 
 def _std_entries(prefix: str, names: list[str], noise) -> list[tuple[str, float]]:
-    """``(prefix.std[name], σ)`` pairs; entries held fixed are marked ``(fixed)``."""
+    """``(prefix.std[name], σ)`` pairs; entries held fixed are marked ``(fixed)``. A full
+    covariance adds its correlations ``(prefix.corr[a,b], Σ_ab / (σ_a σ_b))``, a < b."""
     fixed = set(getattr(noise, "fixed", ()))
-    return [
+    std = noise.std()
+    out = [
         (f"{prefix}.std[{name}]" + (" (fixed)" if i in fixed else ""), value)
-        for i, (name, value) in enumerate(zip(names, noise.std().tolist()))
+        for i, (name, value) in enumerate(zip(names, std.tolist()))
     ]
+    if isinstance(noise, FullCovariance):
+        corr = noise.matrix() / (std[:, None] * std[None, :])
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                out.append((f"{prefix}.corr[{names[a]},{names[b]}]", corr[a, b].item()))
+    return out
 
 
 @torch.no_grad()
@@ -33,7 +42,8 @@ def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
 
     Returns:
         name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``
-        (σ that are not learned, ``fixed`` in the covariance, end in `` (fixed)``),
+        (σ that are not learned, ``fixed`` in the covariance, end in `` (fixed)``;
+        a full covariance adds its correlations ``Q.corr[a,b]``),
         ``stereo.baseline`` (a stereo camera's baseline b in meters), ``motion.wheelbase``.
     """
     out: dict[str, float] = {}
@@ -69,16 +79,22 @@ def format_table(
     rows = [header]
     for key, value in learned.items():
         row = [key]
+        # A σ fixed in the model may be a plain (learnable) one in the true filter.
+        true_key = key if not true or key in true else key.removesuffix(" (fixed)")
         if true:
-            row.append(f"{true[key]:.6g}" if key in true else "-")
+            row.append(f"{true[true_key]:.6g}" if true_key in true else "-")
         if initial:
             row.append(f"{initial[key]:.6g}" if key in initial else "-")
         row.append(f"{value:.6g}")
         if true:
-            if key not in true:
+            if key.endswith(" (fixed)"):
+                row.append("fixed")
+            elif key not in true:
                 row.append("-")
             elif key.endswith((".cx", ".cy", ".skew")):
                 row.append(f"{value - true[key]:+.3f} px")
+            elif ".corr[" in key:
+                row.append(f"{value - true[key]:+.3f}")
             else:
                 row.append(f"{100 * (value / true[key] - 1):+.2f} %")
         rows.append(row)
