@@ -5,7 +5,7 @@ learned σ ×3 / ÷3) it learns the velocity, gyro-bias and accel-bias process n
 both sensors' R, while the σ the config fixes stay exactly where they are.
 
 Tolerances: the reduced run has half the default data (256 instead of 512 sequences of
-100 steps). The default run's worst learned σ errors are ≈ 4.5 % (horizontal velocity
+100 steps) and 2 epochs (the default run has converged after 2). The default run's worst learned σ errors are ≈ 4.5 % (horizontal velocity
 noise, the least informed parameter); with half the data the sampling error grows by
 √2, so σ are held to 10 % and R (far better informed, < 1 % by default) to 3 %.
 """
@@ -34,7 +34,7 @@ def test_quadrotor_learns_process_noise_biases_and_both_sensor_noises(tmp_path):
         "--trainer.enable_model_summary",
         "false",
         "--trainer.max_epochs",
-        "3",
+        "2",
         "--model.export_path",
         str(tmp_path / "learned.yaml"),
         "--data.simulation.num_sequences",
