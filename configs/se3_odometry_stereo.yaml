@@ -5,9 +5,10 @@
 # from deliberately WRONG values under model.filter: every σ off by ×3 or ÷3,
 # f_x +10 %, f_y −10 %, c_x +20 px, c_y −20 px, baseline +10 %.
 #
-#   true   Q σ (v_x, v_y, v_z, ω_x, ω_y, ω_z) per step
-#              = 0.02, 0.015, 0.04 m, 0.002, 0.003, 0.001 rad
-#          initial 0.06, 0.005, 0.12, 0.000667, 0.009, 0.000333
+#   true   Q: full 6 × 6 over the twist (v_x, v_y, v_z, ω_x, ω_y, ω_z) per step,
+#          σ = 0.02, 0.015, 0.04 m, 0.002, 0.003, 0.001 rad, with correlations
+#          ρ(v_x, ω_y) = 0.5 (sideslip with yaw), ρ(v_z, ω_x) = −0.3, ρ(v_y, ω_z) = 0.2
+#          initial: diagonal, σ = 0.06, 0.005, 0.12, 0.000667, 0.009, 0.000333 (ρ = 0)
 #   true   R σ (u, v, d)       = 1.0, 1.0, 0.5 px             initial 3.0, 0.333, 1.5
 #   true   f_x, f_y, c_x, c_y  = 610, 600, 320, 240           initial 671, 540, 340, 220
 #   true   baseline b          = 0.12 m                       initial 0.132
@@ -18,11 +19,12 @@
 # ±1 m, ±0.02, ±0.02, ±0.05 rad). Depth range 0.5–30 m, 640 × 480 images: 8–16 (mean
 # ≈ 14) landmarks in view, disparities ≈ 2–8 px (5–95 %).
 #
-# 96 sequences × 100 steps; Q converges last (R, f, c and b within 2 epochs, the
-# smallest σ, roll ω_z, only after ≈ 7): 8 epochs ≈ 4.5 min on 2 shared CPU cores.
+# 384 sequences × 25 steps (short sequences: the filter's cost grows with its time loop
+# far more than with the batch). Full-batch L-BFGS with up to 50 iterations per epoch:
+# the σ started ÷3 are the slowest; converged after 3 epochs, ≈ 2.5 min on 2 CPU cores.
 seed_everything: 0
 trainer:
-  max_epochs: 8              # one epoch = one full-batch L-BFGS step (up to 20 evaluations)
+  max_epochs: 4              # one epoch = one full-batch L-BFGS step (up to 50 iterations)
   accelerator: cpu
   devices: 1
   logger: false
@@ -34,13 +36,20 @@ model:
   optimizer:
     name: lbfgs
     lr: 1.0
-    max_iter: 20
-    history_size: 20
+    max_iter: 50
+    history_size: 50
   export_path: runs/se3_odometry_stereo/learned_params.yaml
   filter:
     motion: {class: SE3Odometry}
     process_noise:
-      std: [0.06, 0.005, 0.12, 0.0006666666666666666, 0.009, 0.0003333333333333333]
+      type: full
+      matrix:
+        - [0.0036, 0.0, 0.0, 0.0, 0.0, 0.0]
+        - [0.0, 2.5e-05, 0.0, 0.0, 0.0, 0.0]
+        - [0.0, 0.0, 0.0144, 0.0, 0.0, 0.0]
+        - [0.0, 0.0, 0.0, 4.444444444444444e-07, 0.0, 0.0]
+        - [0.0, 0.0, 0.0, 0.0, 8.1e-05, 0.0]
+        - [0.0, 0.0, 0.0, 0.0, 0.0, 1.1111111111111111e-07]
       learnable: true
     sensors:
       stereo:
@@ -57,8 +66,8 @@ model:
 data:
   num_val_sequences: 32
   simulation:
-    num_sequences: 96
-    num_steps: 100
+    num_sequences: 384
+    num_steps: 25
     dt: 0.1
     seed: 0
     controls:
@@ -71,7 +80,14 @@ data:
     initial_std: [0.05, 0.05, 0.05, 0.01, 0.01, 0.01]
     filter:
       motion: {class: SE3Odometry}
-      process_noise: {std: [0.02, 0.015, 0.04, 0.002, 0.003, 0.001]}
+      process_noise:
+        matrix:
+          - [0.0004, 0.0, 0.0, 0.0, 3.0e-05, 0.0]
+          - [0.0, 0.000225, 0.0, 0.0, 0.0, 3.0e-06]
+          - [0.0, 0.0, 0.0016, -2.4e-05, 0.0, 0.0]
+          - [0.0, 0.0, -2.4e-05, 4.0e-06, 0.0, 0.0]
+          - [3.0e-05, 0.0, 0.0, 0.0, 9.0e-06, 0.0]
+          - [0.0, 3.0e-06, 0.0, 0.0, 0.0, 1.0e-06]
       sensors:
         stereo:
           model:

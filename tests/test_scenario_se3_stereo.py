@@ -1,14 +1,13 @@
 """Reduced run of the ``se3_odometry_stereo`` learning scenario (issue 3): SE(3) odometry
 + a rectified stereo camera on 20 landmarks; from the default config's wrong start
-(σ ×3 / ÷3, f ±10 %, c ±20 px, baseline +10 %) it learns Q (6 σ), R (3 σ), the
-intrinsics and the baseline on 128 sequences × 40 steps (short sequences: the cost grows
-with the steps of the filter's time loop far more than with the batch).
+(diagonal Q with σ ×3 / ÷3, f ±10 %, c ±20 px, baseline +10 %) it learns the full 6 × 6
+Q (σ and correlations), R (3 σ), the intrinsics and the baseline on 192 sequences × 25
+steps.
 
-Tolerances: the reduced run has 0.53 × the default data (5 120 instead of 9 600 steps).
-The default run (96 × 100, 8 epochs) gave errors ≤ 2 % (σ), 0.00 % (f, b), 0.05 px (c);
-a 6-epoch 128 × 40 run was not yet converged in the smallest σ (roll, ω_z: −15 %), so
-all 8 epochs are kept. Bounds: baseline 1.5 %, f 0.5 %, c 1.5 px, σ 10 %, held-out RMSE
-within 2 % of the true-parameter filter.
+Tolerances: the reduced run has half the default data (4 800 instead of 9 600 steps).
+The default run (384 × 25, 4 epochs) gave errors ≤ 2.7 % (σ), ≤ 0.02 (correlations),
+0.02 % (f), 0.09 px (c), 0.05 % (b). Bounds: baseline 1.5 %, f 0.5 %, c 1.5 px, σ 10 %,
+correlations 0.1, held-out RMSE within 2 % of the true-parameter filter.
 """
 
 from __future__ import annotations
@@ -37,9 +36,7 @@ def test_se3_stereo_learns_noise_intrinsics_and_baseline_on_a_reduced_run(tmp_pa
         "--model.export_path",
         str(tmp_path / "learned.yaml"),
         "--data.simulation.num_sequences",
-        "128",
-        "--data.simulation.num_steps",
-        "40",
+        "192",
         "--data.num_val_sequences",
         "16",
     ]
@@ -58,5 +55,10 @@ def test_se3_stereo_learns_noise_intrinsics_and_baseline_on_a_reduced_run(tmp_pa
     assert len(stds) == 9  # Q (6) and R (u, v, disparity)
     for key in stds:
         assert learned[key] == pytest.approx(true[key], rel=0.10), key
+    corrs = [k for k in true if k.startswith("Q.corr[")]
+    assert len(corrs) == 15 and all(initial[k] == 0 for k in corrs)
+    assert sum(abs(true[k]) > 0.1 for k in corrs) == 3  # the three correlated pairs
+    for key in corrs:
+        assert learned[key] == pytest.approx(true[key], abs=0.1), key
     rmse = summary["held_out"]["position_rmse"]
     assert rmse < 1.02 * summary["held_out_true_params"]["position_rmse"]
