@@ -16,12 +16,12 @@
 # Controls per step (dt = 0.1 s): forward 0.1 m ± 0.03, lateral / vertical ± 2 cm,
 # rotation rates ± 3 mrad (smooth sinusoids); the true initial pose is the identity
 # (looking down the corridor, +z) retracted by a uniform tangent offset (±1 m, ±0.5 m,
-# ±1 m, ±0.02, ±0.02, ±0.05 rad). Depth range 0.5–30 m, 640 × 480 images: 8–16 (mean
-# ≈ 14) landmarks in view, disparities ≈ 2–8 px (5–95 %).
+# ±1 m, ±0.02, ±0.02, ±0.05 rad). Depth range 0.5–30 m, 640 × 480 images: 10–15 (mean
+# ≈ 12) landmarks in view, disparities ≈ 2–6.5 px (5–95 %).
 #
 # 384 sequences × 25 steps (short sequences: the filter's cost grows with its time loop
 # far more than with the batch). Full-batch L-BFGS with up to 50 iterations per epoch:
-# the σ started ÷3 are the slowest; converged after 3 epochs, ≈ 2.5 min on 2 CPU cores.
+# the σ started ÷3 are the slowest; converged after 3 epochs, ≈ 2 min on 2 CPU cores.
 seed_everything: 0
 trainer:
   max_epochs: 4              # one epoch = one full-batch L-BFGS step (up to 50 iterations)
