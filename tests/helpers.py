@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
@@ -103,3 +105,26 @@ def pr_other_columns() -> list[int]:
     pose_cols = set(range(PR_SPACE.tangent_dim)[PR_SPACE.tangent_slice("p")])
     pose_cols |= set(range(PR_SPACE.tangent_dim)[PR_SPACE.tangent_slice("R")])
     return [i for i in range(PR_SPACE.tangent_dim) if i not in pose_cols]
+
+
+def quiet_fit(config: Path, tmp_path: Path, *extra: str):
+    """``python -m training fit --config config`` into ``tmp_path`` without progress bar or
+    model summary, exporting to ``tmp_path/learned.yaml``; ``extra`` are more CLI args.
+    Returns the LightningCLI."""
+    from training.cli import cli_main
+
+    args = [
+        "fit",
+        "--config",
+        str(config),
+        "--trainer.default_root_dir",
+        str(tmp_path),
+        "--trainer.enable_progress_bar",
+        "false",
+        "--trainer.enable_model_summary",
+        "false",
+        "--model.export_path",
+        str(tmp_path / "learned.yaml"),
+        *extra,
+    ]
+    return cli_main(args)

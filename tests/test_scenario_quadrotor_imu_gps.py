@@ -5,9 +5,10 @@ learned σ ×3 / ÷3) it learns the velocity, gyro-bias and accel-bias process n
 both sensors' R, while the σ the config fixes stay exactly where they are.
 
 Tolerances: the reduced run has half the default data (256 instead of 512 sequences of
-100 steps) and 2 epochs (the default run has converged after 2). The default run's worst learned σ errors are ≈ 4.5 % (horizontal velocity
-noise, the least informed parameter); with half the data the sampling error grows by
-√2, so σ are held to 10 % and R (far better informed, < 1 % by default) to 3 %.
+100 steps) and 2 epochs (the default run has converged after 2). The default run's worst
+learned σ error is ≈ 4 % (horizontal velocity noise, the least informed parameter:
+its sampling error is ≈ 2.5 %); with half the data that grows by √2, so σ are held to
+10 % and R (far better informed, ≤ 1 % by default) to 3 %.
 """
 
 from __future__ import annotations
@@ -16,33 +17,21 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from training.cli import cli_main
+from helpers import quiet_fit
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "quadrotor_imu_gps.yaml"
 
 
 def test_quadrotor_learns_process_noise_biases_and_both_sensor_noises(tmp_path):
-    args = [
-        "fit",
-        "--config",
-        str(CONFIG),
-        "--trainer.default_root_dir",
-        str(tmp_path),
-        "--trainer.enable_progress_bar",
-        "false",
-        "--trainer.enable_model_summary",
-        "false",
+    extra = [
         "--trainer.max_epochs",
         "2",
-        "--model.export_path",
-        str(tmp_path / "learned.yaml"),
         "--data.simulation.num_sequences",
         "256",
         "--data.num_val_sequences",
         "16",
     ]
-    summary = cli_main(args).model.summary
+    summary = quiet_fit(CONFIG, tmp_path, *extra).model.summary
     learned, true, initial = summary["learned"], summary["true"], summary["initial"]
     cfg = yaml.safe_load(CONFIG.read_text())
     fixed = cfg["model"]["filter"]["process_noise"]["fixed"]

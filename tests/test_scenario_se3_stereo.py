@@ -16,31 +16,19 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from training.cli import cli_main
+from helpers import quiet_fit
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "se3_odometry_stereo.yaml"
 
 
 def test_se3_stereo_learns_noise_intrinsics_and_baseline_on_a_reduced_run(tmp_path):
-    args = [
-        "fit",
-        "--config",
-        str(CONFIG),
-        "--trainer.default_root_dir",
-        str(tmp_path),
-        "--trainer.enable_progress_bar",
-        "false",
-        "--trainer.enable_model_summary",
-        "false",
-        "--model.export_path",
-        str(tmp_path / "learned.yaml"),
+    extra = [
         "--data.simulation.num_sequences",
         "192",
         "--data.num_val_sequences",
         "16",
     ]
-    summary = cli_main(args).model.summary
+    summary = quiet_fit(CONFIG, tmp_path, *extra).model.summary
     learned, true, initial = summary["learned"], summary["true"], summary["initial"]
     cfg = yaml.safe_load(CONFIG.read_text())
     true_camera = cfg["data"]["simulation"]["filter"]["sensors"]["stereo"]["model"]

@@ -19,25 +19,15 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from training.cli import cli_main
+from helpers import quiet_fit
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 
 def reduced_fit(name: str, tmp_path: Path):
-    args = [
-        "fit",
-        "--config",
-        str(CONFIGS / f"{name}.yaml"),
-        "--trainer.default_root_dir",
-        str(tmp_path),
-        "--trainer.enable_progress_bar",
-        "false",
-        "--trainer.enable_model_summary",
-        "false",
-        "--model.export_path",
-        str(tmp_path / "learned.yaml"),
+    return quiet_fit(
+        CONFIGS / f"{name}.yaml",
+        tmp_path,
         "--data.simulation.num_sequences",
         "64",
         "--data.simulation.num_steps",
@@ -46,8 +36,7 @@ def reduced_fit(name: str, tmp_path: Path):
         "16",
         "--trainer.max_epochs",
         "3",
-    ]
-    return cli_main(args)
+    )
 
 
 def true_motion(name: str) -> dict:

@@ -9,35 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from helpers import quiet_fit
 
 from torchekf.io import export_params, load_params, save_data
 from torchekf.sim import simulate_from_spec
-from training.cli import cli_main
 
 CONFIGS = sorted(Path("configs").glob("*.yaml"))
 
 
-def fit(config: Path, tmp_path: Path, *extra: str):
-    args = [
-        "fit",
-        "--config",
-        str(config),
-        "--trainer.default_root_dir",
-        str(tmp_path),
-        "--trainer.enable_progress_bar",
-        "false",
-        "--trainer.enable_model_summary",
-        "false",
-        "--model.export_path",
-        str(tmp_path / "learned.yaml"),
-        *extra,
-    ]
-    return cli_main(args)
-
-
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)
 def test_every_config_runs_with_fast_dev_run(config, tmp_path):
-    cli = fit(
+    cli = quiet_fit(
         config,
         tmp_path,
         "--trainer.fast_dev_run",
@@ -62,14 +44,14 @@ def test_unknown_config_key_is_an_error(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(cfg))
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['sigma'\] in filter.process_noise"):
-        fit(path, tmp_path, "--trainer.fast_dev_run", "true")
+        quiet_fit(path, tmp_path, "--trainer.fast_dev_run", "true")
     with pytest.raises(SystemExit):
-        fit(Path("configs/linear_cv.yaml"), tmp_path, "--model.learning_rate", "3")
+        quiet_fit(Path("configs/linear_cv.yaml"), tmp_path, "--model.learning_rate", "3")
 
 
 def test_camera_learning_recovers_intrinsics_and_noise_on_a_reduced_run(tmp_path):
     """A smaller default run (64 sequences × 100 steps): the same wrong start converges."""
-    cli = fit(
+    cli = quiet_fit(
         Path("configs/diffdrive_camera.yaml"),
         tmp_path,
         "--data.simulation.num_sequences",
@@ -114,8 +96,8 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
     )
     b_path = tmp_path / "b.yaml"
     b_path.write_text(yaml.safe_dump(cfg))
-    a = fit(a_path, tmp_path / "a").model.summary
-    b = fit(b_path, tmp_path / "b").model.summary
+    a = quiet_fit(a_path, tmp_path / "a").model.summary
+    b = quiet_fit(b_path, tmp_path / "b").model.summary
     for key in a["learned"]:
         assert a["learned"][key] == pytest.approx(b["learned"][key], rel=1e-9), key
     assert a["learned"]["Q.std[px]"] != pytest.approx(0.15)  # it did learn
@@ -126,7 +108,7 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
 
 def test_state_losses_and_adam_run(tmp_path):
     for loss, opt in (("state_nll", "lbfgs"), ("state_mse", "adam")):
-        cli = fit(
+        cli = quiet_fit(
             Path("configs/linear_cv.yaml"),
             tmp_path / loss,
             "--trainer.max_epochs",
@@ -148,7 +130,7 @@ def test_state_losses_and_adam_run(tmp_path):
 def test_export_command_from_checkpoint_reproduces_learned_filter(tmp_path):
     from torchekf.cli import main
 
-    cli = fit(
+    cli = quiet_fit(
         Path("configs/linear_cv.yaml"),
         tmp_path,
         "--trainer.max_epochs",
@@ -171,7 +153,7 @@ def test_export_command_from_checkpoint_reproduces_learned_filter(tmp_path):
 def test_num_threads_option(tmp_path):
     previous = torch.get_num_threads()
     try:
-        fit(
+        quiet_fit(
             Path("configs/linear_cv.yaml"),
             tmp_path,
             "--trainer.fast_dev_run",
@@ -189,7 +171,7 @@ def test_num_threads_option(tmp_path):
     finally:
         torch.set_num_threads(previous)
     with pytest.raises(ValueError, match="num_threads must be >= 1"):
-        fit(
+        quiet_fit(
             Path("configs/linear_cv.yaml"),
             tmp_path,
             "--trainer.fast_dev_run",
