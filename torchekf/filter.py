@@ -455,6 +455,7 @@ class ExtendedKalmanFilter(nn.Module):
         masks: Mapping[str, Tensor] | None = None,
         *,
         return_innovations: bool = True,
+        update_form: str = "auto",
     ) -> FilterResult:
         """Run the filter over a batch of sequences.
 
@@ -467,6 +468,8 @@ class ExtendedKalmanFilter(nn.Module):
             dt: step length τ > 0 in seconds.
             masks: sensor name → bool ``(B, T, K)``, true where measured (default: all).
             return_innovations: also keep innovations and per-block S per step.
+            update_form: ``"auto"``, ``"information"`` or ``"covariance"`` (see
+                :func:`update`; the result is the same, the cost is not).
 
         Returns:
             :class:`FilterResult`.
@@ -497,6 +500,7 @@ class ExtendedKalmanFilter(nn.Module):
                     z[:, t],
                     mask,
                     return_innovation_cov=return_innovations,
+                    form=update_form,
                 )
                 mean, cov = res.mean, res.cov
                 ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
