@@ -314,6 +314,11 @@ def test_covariance_and_information_forms_agree_with_masks_and_gradients():
         torch.testing.assert_close(g, grads["covariance"][name], rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="form must be 'auto', 'information' or 'covariance'"):
         update(mean, cov, cam, chol, data["meas_camera"][:, 0], form="joseph")
+    with torch.no_grad():
+        runs = [run(ekf, data, update_form=form) for form in ("information", "covariance")]
+    for name in ("mean", "cov", "log_likelihood", "nis"):
+        a, b = (getattr(r, name) for r in runs)
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
 
 
 # ---------------------------------------------------------------- gradients

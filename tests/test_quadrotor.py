@@ -132,11 +132,20 @@ def test_batched_equals_loop(batch):
         torch.testing.assert_close(F.reshape(-1, 12, 12)[i], Fi, atol=1e-14, rtol=0)
 
 
-def test_gradcheck_log_mass_and_inertia():
+@pytest.mark.parametrize("acceleration_state", [False, True])
+def test_gradcheck_log_mass_and_inertia(acceleration_state):
     gen = torch.Generator().manual_seed(3)
-    model = QuadrotorDynamics(mass=1.2, inertia=J_DIAG, learn_mass=True, learn_inertia=True)
+    model = QuadrotorDynamics(
+        mass=1.2,
+        inertia=J_DIAG,
+        learn_mass=True,
+        learn_inertia=True,
+        acceleration_state=acceleration_state,
+    )
     assert {n for n, _ in model.named_parameters()} == {"log_mass", "log_inertia"}
     x, u = random_state((2,), gen), random_control((2,), gen)
+    if acceleration_state:
+        x = with_acceleration(x, gen)
 
     def fn(log_m, log_j):
         params = {"log_mass": log_m, "log_inertia": log_j}
