@@ -15,7 +15,10 @@ A filter spec is a mapping::
 
 ``class`` is a built-in name (see :data:`MOTION_MODELS`, :data:`OBSERVATION_MODELS`) or
 a dotted import path ``package.module.ClassName`` of a user model, in which case the
-other keys are its constructor's keyword arguments. Unknown keys are errors.
+other keys are its constructor's keyword arguments. Unknown keys are errors. A motion
+model's ``base`` mapping (:class:`~torchekf.models.RandomWalkStates`) is itself a motion
+spec, and a sensor whose constructor takes ``state_space`` gets the motion model's
+state space unless its spec sets one.
 """
 
 from __future__ import annotations
