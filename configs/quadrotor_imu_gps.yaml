@@ -21,7 +21,7 @@
 # a uniform tangent offset; biases up to ±0.02 rad/s and ±0.2 m/s².
 seed_everything: 0
 trainer:
-  max_epochs: 4              # one epoch = one full-batch L-BFGS step (up to 20 evaluations);
+  max_epochs: 4              # one epoch = one full-batch L-BFGS step (up to 20 iterations);
                              # converged after 2, a converged epoch costs 1 evaluation
   accelerator: cpu
   devices: 1

@@ -306,7 +306,7 @@ def test_covariance_and_information_forms_agree_with_masks_and_gradients():
         total.backward()
         outs[form] = steps
         grads[form] = {n: p.grad.clone() for n, p in ekf.named_parameters()}
-    assert mask.sum(-1).max() * 3 > 3 and (mask.sum(-1) == 0).any()  # both regimes of "auto"
+    assert (mask.sum(-1) > 1).any()  # several blocks stacked in the covariance form
     for a, b in zip(outs["information"], outs["covariance"]):
         for name in ("mean", "cov", "log_likelihood", "nis", "count", "innovation_cov"):
             torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=1e-10)
@@ -319,6 +319,53 @@ def test_covariance_and_information_forms_agree_with_masks_and_gradients():
     for name in ("mean", "cov", "log_likelihood", "nis"):
         a, b = (getattr(r, name) for r in runs)
         torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+def test_auto_form_follows_the_measured_scalars_and_empty_steps_are_skipped(monkeypatch):
+    """ "auto" takes the covariance form when K'·m < d and the information form otherwise;
+    a step where no sample measures returns the prior belief, as a fully masked sample
+    of a measured step does."""
+    import torchekf.filter as core
+
+    calls = []
+    for name in ("_covariance_form", "_information_form"):
+        original = getattr(core, name)
+
+        def counted(*args, _name=name, _original=original):
+            calls.append(_name)
+            return _original(*args)
+
+        monkeypatch.setattr(core, name, counted)
+    gen = torch.Generator().manual_seed(3)
+    a = torch.randn(2, 4, 4, generator=gen)
+    P = a @ a.mT + torch.eye(4)
+    x = torch.randn(2, 4, generator=gen)
+    chol_r = torch.eye(2) * 0.5
+    gps = LinearObservation(torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]))
+    z = torch.randn(2, 1, 2, generator=gen)
+    one = update(x, P, gps, chol_r, z, torch.tensor([[True], [False]]))
+    assert calls == ["_covariance_form"]  # K'·m = 2 < d = 4
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=2, steps=1, seed=6)
+    cam = ekf.sensors["camera"]
+    assert data["mask_camera"][:, 0].any()
+    update(
+        data["initial_mean"],
+        data["initial_cov"],
+        cam,
+        ekf.measurement_noise["camera"].cholesky(),
+        data["meas_camera"][:, 0],
+        data["mask_camera"][:, 0],
+    )
+    assert calls[1:] == ["_information_form"]  # K'·m ≥ 3 = d
+    none = update(x, P, gps, chol_r, z, torch.zeros(2, 1, dtype=torch.bool))
+    assert len(calls) == 2  # skipped: no form ran
+    for res in (none, one):
+        torch.testing.assert_close(res.mean[1], x[1], rtol=0, atol=0)
+        torch.testing.assert_close(res.cov[1], P[1], rtol=0, atol=1e-15)
+        assert res.log_likelihood[1] == 0 and res.nis[1] == 0 and res.count[1] == 0
+    torch.testing.assert_close(none.mean, x, rtol=0, atol=0)
+    assert not none.used.any() and (none.innovation == 0).all()
 
 
 # ---------------------------------------------------------------- gradients

@@ -33,7 +33,7 @@ def test_full_covariance_round_trip_and_pd_by_construction():
     torch.testing.assert_close(cov.matrix(), a)
     torch.testing.assert_close(cov.std(), a.diagonal().sqrt())
     with torch.no_grad():
-        cov.lower.normal_()
+        cov.unit_lower.normal_()
         cov.log_diag.normal_()
     assert (torch.linalg.eigvalsh(cov.matrix()) > 0).all()
     fixed = FullCovariance(a, learnable=False)
@@ -127,6 +127,13 @@ def test_fixed_entries_keep_their_value_and_get_no_gradient():
         covariance_from_spec({"std": [1.0] * 4, "fixed": [4]}, 4, "Q")
     with pytest.raises(ValueError, match="fixed must hold distinct indices"):
         DiagonalCovariance([1.0, 1.0], fixed=[0, 0])
+    with pytest.raises(ValueError, match="fixed must be a list of integer indices"):
+        DiagonalCovariance([1.0, 1.0], fixed=[1.7])
+    # A state dict saved before `fixed` existed (no mask buffers) still loads.
+    old = {"log_std": torch.log(torch.tensor([0.5, 0.25]) - 1e-9)}
+    loaded = DiagonalCovariance([1.0, 1.0])
+    loaded.load_state_dict(old)
+    torch.testing.assert_close(loaded.std(), torch.tensor([0.5, 0.25]))
     with pytest.raises(ValueError, match="Q.fixed is supported by type 'diagonal' only"):
         covariance_from_spec({"matrix": [[1.0]], "fixed": [0]}, 1, "Q")
 
@@ -136,7 +143,7 @@ def test_full_covariance_off_diagonal_parameters_are_scale_free():
     a = torch.tensor([[2.0, 0.3, 0.1], [0.3, 1.0, -0.2], [0.1, -0.2, 0.5]])
     d = torch.diag(torch.tensor([1e-3, 10.0, 0.2]))
     base, scaled = FullCovariance(a), FullCovariance(d @ a @ d)
-    torch.testing.assert_close(scaled.lower, base.lower, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(scaled.unit_lower, base.unit_lower, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(scaled.matrix(), d @ a @ d, rtol=1e-12, atol=1e-18)
     L = torch.linalg.cholesky(a)
-    torch.testing.assert_close(base.lower, torch.tril(L / L.diagonal()[:, None], -1))
+    torch.testing.assert_close(base.unit_lower, torch.tril(L / L.diagonal()[:, None], -1))

@@ -5,9 +5,10 @@ Q (σ and correlations), R (3 σ), the intrinsics and the baseline on 192 sequen
 steps.
 
 Tolerances: the reduced run has half the default data (4 800 instead of 9 600 steps).
-The default run (384 × 25, 4 epochs) gave errors ≤ 2.7 % (σ), ≤ 0.02 (correlations),
+The default run (384 × 25, 4 epochs) gave errors ≤ 2.7 % (σ), ≤ 0.039 (correlations),
 0.02 % (f), 0.09 px (c), 0.05 % (b). Bounds: baseline 1.5 %, f 0.5 %, c 1.5 px, σ 10 %,
-correlations 0.1, held-out RMSE within 2 % of the true-parameter filter.
+correlations 0.07 (√2 × the default's worst, plus margin), held-out RMSE within 2 % of
+the true-parameter filter.
 """
 
 from __future__ import annotations
@@ -47,6 +48,6 @@ def test_se3_stereo_learns_noise_intrinsics_and_baseline_on_a_reduced_run(tmp_pa
     assert len(corrs) == 15 and all(initial[k] == 0 for k in corrs)
     assert sum(abs(true[k]) > 0.1 for k in corrs) == 3  # the three correlated pairs
     for key in corrs:
-        assert learned[key] == pytest.approx(true[key], abs=0.1), key
+        assert learned[key] == pytest.approx(true[key], abs=0.07), key
     rmse = summary["held_out"]["position_rmse"]
     assert rmse < 1.02 * summary["held_out_true_params"]["position_rmse"]

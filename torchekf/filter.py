@@ -31,8 +31,10 @@ When the measured scalars of a step are fewer than the state's tangent dimension
     P⁺ = (I − K H) P (I − K H)ᵀ + K blockdiag(R) Kᵀ      (Joseph form: PSD for PSD P)
     log p(y) = −½ (‖L_S⁻¹ y‖² + log det S + M log 2π).
 
-The two forms are the same update (tests check it to 1e-10); each is the cheaper one in
-its regime (``update(form=...)`` forces one).
+The two forms are the same update (tests check it to 1e-10, values and gradients). The
+switch at K'·m = d is a rule of thumb: the covariance form factors an M × M matrix, the
+information form a d × d one, and both do O(d³) products; it was measured only at
+M = 3, 6 with d = 21 (``benchmarks/bench_update_forms.py``). ``update(form=...)`` forces one.
 
 Masked measurements (missing, NaN, out of view, behind the camera) enter with m_i = 0
 (H_i = 0, y_i = 0, and their log det R is removed from log det S); shapes stay fixed and
@@ -147,7 +149,7 @@ def update(
     compact: bool = True,
     form: str = "auto",
 ) -> UpdateResult:
-    """Joint EKF update with K independent measurement blocks (square-root information form).
+    """Joint EKF update with K independent measurement blocks (information or covariance form).
 
     See the module docstring for the equations.
 
@@ -475,6 +477,10 @@ class ExtendedKalmanFilter(nn.Module):
             :class:`FilterResult`.
         """
         dt = check_dt(dt)
+        if update_form not in ("auto", "information", "covariance"):
+            raise ValueError(
+                f"update_form must be 'auto', 'information' or 'covariance', got {update_form!r}"
+            )
         self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
         masks = masks or {}
         process_cov = self.process_noise.matrix()

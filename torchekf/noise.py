@@ -97,6 +97,13 @@ class DiagonalCovariance(Covariance):
         self.register_buffer("fixed_mask", mask)
         self.register_buffer("fixed_log_std", log_std.clone())
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Files exported before ``fixed`` existed have no mask: nothing was fixed then.
+        if prefix + "fixed_mask" not in state_dict and prefix + "log_std" in state_dict:
+            state_dict[prefix + "fixed_mask"] = torch.zeros_like(self.fixed_mask)
+            state_dict[prefix + "fixed_log_std"] = state_dict[prefix + "log_std"].clone()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def std(self) -> Tensor:
         log_std = torch.where(self.fixed_mask, self.fixed_log_std, self.log_std)
         return self.min_std + torch.exp(log_std)
@@ -148,18 +155,18 @@ class FullCovariance(Covariance):
         self.learnable = bool(learnable)
         self.min_diag = float(min_diag)
         log_diag = torch.log(chol.diagonal() - self.min_diag)
-        lower = torch.tril(chol / chol.diagonal()[:, None], -1)
+        unit_lower = torch.tril(chol / chol.diagonal()[:, None], -1)
         if self.learnable:
             self.log_diag = nn.Parameter(log_diag)
-            self.lower = nn.Parameter(lower)
+            self.unit_lower = nn.Parameter(unit_lower)
         else:
             self.register_buffer("log_diag", log_diag)
-            self.register_buffer("lower", lower)
+            self.register_buffer("unit_lower", unit_lower)
 
     def cholesky(self) -> Tensor:
         diag = self.min_diag + torch.exp(self.log_diag)
         eye = torch.eye(self.dim, dtype=diag.dtype, device=diag.device)
-        return diag[:, None] * (torch.tril(self.lower, -1) + eye)
+        return diag[:, None] * (torch.tril(self.unit_lower, -1) + eye)
 
     def spec(self) -> dict:
         return {
@@ -176,9 +183,12 @@ class FullCovariance(Covariance):
 def _fixed_indices(fixed, dim: int) -> tuple[int, ...]:
     """Validate ``fixed``: distinct integer indices in [0, dim)."""
     try:
-        out = tuple(int(i) for i in fixed)
-    except (TypeError, ValueError) as err:
+        items = list(fixed)
+    except TypeError as err:
         raise ValueError(f"fixed must be a list of integer indices, got {fixed!r}") from err
+    if any(isinstance(i, bool) or not isinstance(i, int) for i in items):
+        raise ValueError(f"fixed must be a list of integer indices, got {fixed!r}")
+    out = tuple(items)
     bad = [i for i in out if not 0 <= i < dim]
     if bad or len(set(out)) != len(out):
         raise ValueError(f"fixed must hold distinct indices in [0, {dim}), got {list(out)}")

@@ -42,7 +42,7 @@ def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
 
     Returns:
         name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``
-        (σ that are not learned, ``fixed`` in the covariance, end in `` (fixed)``;
+        (σ held by a covariance's ``fixed`` indices end in `` (fixed)``;
         a full covariance adds its correlations ``Q.corr[a,b]``),
         ``stereo.baseline`` (a stereo camera's baseline b in meters), ``motion.wheelbase``.
     """
@@ -79,8 +79,11 @@ def format_table(
     rows = [header]
     for key, value in learned.items():
         row = [key]
-        # A σ fixed in the model may be a plain (learnable) one in the true filter.
-        true_key = key if not true or key in true else key.removesuffix(" (fixed)")
+        # A σ fixed in one filter may be a plain (learnable) one in the other.
+        true_key = key
+        if true and key not in true:
+            plain = key.removesuffix(" (fixed)")
+            true_key = plain if plain in true else f"{plain} (fixed)"
         if true:
             row.append(f"{true[true_key]:.6g}" if true_key in true else "-")
         if initial:

@@ -18,7 +18,7 @@ a dotted import path ``package.module.ClassName`` of a user model, in which case
 other keys are its constructor's keyword arguments. Unknown keys are errors. A motion
 model's ``base`` mapping (:class:`~torchekf.models.RandomWalkStates`) is itself a motion
 spec, and a sensor whose constructor takes ``state_space`` gets the motion model's
-state space unless its spec sets one.
+state space (as its plain-data ``spec()``, like a config value) unless its spec sets one.
 """
 
 from __future__ import annotations
@@ -184,8 +184,8 @@ def _import_class(name: str, path: str) -> type:
 def _build_model(
     spec, path: str, registry: dict[str, type], base: type, base_dir, state_space=None
 ):
-    """Build one model; ``state_space`` (the motion model's) is passed to a constructor
-    that takes a ``state_space`` argument when the spec does not set one."""
+    """Build one model; ``state_space`` (the motion model's) is passed, as its ``spec()``,
+    to a constructor that takes a ``state_space`` argument when the spec does not set one."""
     if not isinstance(spec, dict) or "class" not in spec:
         raise ConfigError(f"{path} must be a mapping with a 'class' key, got {spec!r}")
     name = spec["class"]
@@ -201,7 +201,7 @@ def _build_model(
         spec["base"] = _build_model(spec["base"], f"{path}.base", registry, base, base_dir)
     if state_space is not None and "state_space" not in spec:
         if "state_space" in inspect.signature(cls).parameters:
-            spec["state_space"] = state_space
+            spec["state_space"] = state_space.spec()
     return _from_signature(cls, spec, path)
 
 

@@ -198,8 +198,9 @@ class RadialPinholeCamera(PoseCamera):
         image_size, depth_range: as for :class:`~torchekf.models.stereo.PoseCamera`.
         learn_distortion: learn (a₁, a₂).
         learn_intrinsics, learn_skew: see :func:`~torchekf.models.camera.as_intrinsics`.
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
-            the spec of one.
+        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
+            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
+            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
     """
 
     def __init__(

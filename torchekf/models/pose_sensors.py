@@ -191,8 +191,9 @@ class PositionSensor(PoseObservationModel):
     Args:
         lever_arm: ℓ, the antenna position in the body frame in meters (default 0).
         learn_lever_arm: make ℓ an ``nn.Parameter`` (calibration by training).
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
-            the spec of one.
+        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
+            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
+            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
     """
 
     def __init__(
@@ -247,8 +248,9 @@ class LandmarkPositionSensor(PoseObservationModel):
         landmarks: world points m_k, ``(K, 3)``.
         extrinsic: M ``(4, 4)`` with p_sensor = M p_body (default identity).
         max_range: the sensor returns landmarks closer than this (meters); None: all.
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
-            the spec of one.
+        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
+            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
+            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
     """
 
     def __init__(

@@ -58,8 +58,9 @@ class PoseCamera(PoseObservationModel):
         image_size: (width, height) in pixels; inside when 0 ≤ u < width, 0 ≤ v < height.
         depth_range: (min, max) depth Z in meters at which the sensor returns a point.
         learn_intrinsics, learn_skew: see :func:`as_intrinsics`.
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
-            the spec of one.
+        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
+            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
+            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
     """
 
     def __init__(
@@ -162,8 +163,9 @@ class StereoCamera(PoseCamera):
         image_size, depth_range: as for :class:`PoseCamera`.
         learn_baseline: learn log b.
         learn_intrinsics, learn_skew: see :func:`as_intrinsics`.
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first, or
-            the spec of one.
+        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
+            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
+            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
     """
 
     def __init__(
