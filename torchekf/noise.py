@@ -21,6 +21,8 @@ from abc import abstractmethod
 import torch
 from torch import Tensor, nn
 
+from torchekf.parameters import register_value
+
 __all__ = ["Covariance", "DiagonalCovariance", "FullCovariance", "covariance_from_spec"]
 
 
@@ -88,10 +90,7 @@ class DiagonalCovariance(Covariance):
         self.min_std = float(min_std)
         self.fixed = _fixed_indices(fixed, self.dim)
         log_std = torch.log(std - self.min_std)
-        if self.learnable:
-            self.log_std = nn.Parameter(log_std)
-        else:
-            self.register_buffer("log_std", log_std)
+        register_value(self, "log_std", log_std, self.learnable)
         mask = torch.zeros(self.dim, dtype=torch.bool)
         mask[list(self.fixed)] = True
         self.register_buffer("fixed_mask", mask)
@@ -156,12 +155,8 @@ class FullCovariance(Covariance):
         self.min_diag = float(min_diag)
         log_diag = torch.log(chol.diagonal() - self.min_diag)
         unit_lower = torch.tril(chol / chol.diagonal()[:, None], -1)
-        if self.learnable:
-            self.log_diag = nn.Parameter(log_diag)
-            self.unit_lower = nn.Parameter(unit_lower)
-        else:
-            self.register_buffer("log_diag", log_diag)
-            self.register_buffer("unit_lower", unit_lower)
+        register_value(self, "log_diag", log_diag, self.learnable)
+        register_value(self, "unit_lower", unit_lower, self.learnable)
 
     def cholesky(self) -> Tensor:
         diag = self.min_diag + torch.exp(self.log_diag)

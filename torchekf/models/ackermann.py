@@ -7,10 +7,11 @@ follows the unicycle step of :mod:`torchekf.models.diffdrive` (Euler or exact).
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.models.base import MotionModel
 from torchekf.models.diffdrive import PLANAR_POSE, planar_step, planar_step_jacobian
+from torchekf.parameters import register_value
 
 __all__ = ["Ackermann"]
 
@@ -41,10 +42,7 @@ class Ackermann(MotionModel):
         self.tangent_names = ("x", "y", "theta")
         self.position_indices = (0, 1)
         log_l = torch.log(torch.as_tensor(float(wheelbase)))
-        if self.learn_wheelbase:
-            self.log_wheelbase = nn.Parameter(log_l)
-        else:
-            self.register_buffer("log_wheelbase", log_l)
+        register_value(self, "log_wheelbase", log_l, self.learn_wheelbase)
 
     @property
     def wheelbase(self) -> Tensor:

@@ -27,6 +27,7 @@ from torchekf.lie import se3
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.models.diffdrive import PLANAR_POSE
+from torchekf.parameters import register_value
 
 __all__ = [
     "PinholeIntrinsics",
@@ -81,16 +82,9 @@ class PinholeIntrinsics(nn.Module):
         focal = torch.zeros(2, dtype=dtype)
         center = torch.zeros(2, dtype=dtype)
         skew_offset = torch.zeros((), dtype=dtype)
-        if self.learnable:
-            self.focal_scale = nn.Parameter(focal)
-            self.center_offset = nn.Parameter(center)
-        else:
-            self.register_buffer("focal_scale", focal)
-            self.register_buffer("center_offset", center)
-        if self.learn_skew:
-            self.skew_offset = nn.Parameter(skew_offset)
-        else:
-            self.register_buffer("skew_offset", skew_offset)
+        register_value(self, "focal_scale", focal, self.learnable)
+        register_value(self, "center_offset", center, self.learnable)
+        register_value(self, "skew_offset", skew_offset, self.learn_skew)
 
     def values(self) -> Tensor:
         """(f_x, f_y, c_x, c_y, s), shape ``(5,)``."""

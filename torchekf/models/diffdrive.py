@@ -16,10 +16,11 @@ Integration over a step τ with constant (v, ω):
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import MotionModel
+from torchekf.parameters import register_value
 
 __all__ = ["DifferentialDrive", "planar_step", "planar_step_jacobian", "sinc"]
 
@@ -149,10 +150,7 @@ class DifferentialDrive(MotionModel):
         self.position_indices = (0, 1)
         if axle_length is not None:
             log_axle = torch.log(torch.as_tensor(float(axle_length)))
-            if self.learn_axle_length:
-                self.log_axle_length = nn.Parameter(log_axle)
-            else:
-                self.register_buffer("log_axle_length", log_axle)
+            register_value(self, "log_axle_length", log_axle, self.learn_axle_length)
         else:
             self.log_axle_length = None
 

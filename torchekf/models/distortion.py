@@ -46,11 +46,12 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.camera import PinholeIntrinsics
 from torchekf.models.stereo import PoseCamera
+from torchekf.parameters import register_value
 
 __all__ = [
     "distort",
@@ -230,10 +231,7 @@ class RadialPinholeCamera(PoseCamera):
         if coeffs.shape != (2,) or not torch.isfinite(coeffs).all():
             raise ValueError(f"distortion must be two finite numbers (a1, a2), got {distortion!r}")
         self.learn_distortion = bool(learn_distortion)
-        if self.learn_distortion:
-            self.distortion = nn.Parameter(coeffs.clone())
-        else:
-            self.register_buffer("distortion", coeffs.clone())
+        register_value(self, "distortion", coeffs.clone(), self.learn_distortion)
         self.measurement_space = VectorSpace(2)
         self.measurement_names = ("u", "v")
 

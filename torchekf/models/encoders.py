@@ -19,10 +19,11 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.models.base import MotionModel
 from torchekf.models.diffdrive import PLANAR_POSE, planar_step, planar_step_jacobian
+from torchekf.parameters import register_value
 
 __all__ = ["EncoderDifferentialDrive"]
 
@@ -77,11 +78,7 @@ class EncoderDifferentialDrive(MotionModel):
             ("log_wheel_diameter", wheel_diameter, self.learn_wheel_diameter),
             ("log_axle_length", axle_length, self.learn_axle_length),
         ):
-            log_value = torch.log(torch.as_tensor(value))
-            if learn:
-                setattr(self, name, nn.Parameter(log_value))
-            else:
-                self.register_buffer(name, log_value)
+            register_value(self, name, torch.log(torch.as_tensor(value)), learn)
 
     @property
     def wheel_diameter(self) -> Tensor:

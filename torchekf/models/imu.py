@@ -36,12 +36,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, gather_blocks
+from torchekf.parameters import register_value, vector3
 
 __all__ = ["IMU", "imu_state_space"]
 
@@ -52,13 +53,6 @@ def imu_state_space() -> ProductSpace:
     return ProductSpace(
         [("p", v3), ("R", SO3Space()), ("v", v3), ("omega", v3), ("b_g", v3), ("b_a", v3)]
     )
-
-
-def _vector3(value, name: str) -> Tensor:
-    t = torch.as_tensor(value, dtype=torch.get_default_dtype())
-    if t.shape != (3,) or not torch.isfinite(t).all():
-        raise ValueError(f"{name} must be a finite (3,) vector, got {value!r}")
-    return t.clone()
 
 
 def _rotation(value) -> Tensor:
@@ -141,12 +135,8 @@ class IMU(ObservationModel):
         if not self.gravity > 0:
             raise ValueError(f"gravity must be positive, got {gravity!r}")
         self.register_buffer("imu_rotation", _rotation(imu_rotation))
-        arm = _vector3(lever_arm, "lever_arm")
         self.learn_lever_arm = bool(learn_lever_arm)
-        if self.learn_lever_arm:
-            self.lever_arm = nn.Parameter(arm)
-        else:
-            self.register_buffer("lever_arm", arm)
+        register_value(self, "lever_arm", vector3(lever_arm, "lever_arm"), self.learn_lever_arm)
 
     def _get(self, state: Tensor, role: str) -> Tensor | None:
         name = self.names[role]

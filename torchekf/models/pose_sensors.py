@@ -36,13 +36,14 @@ import math
 from collections.abc import Mapping
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3, so3
 from torchekf.lie_spaces import ProductSpace, SE3Space, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, check_landmarks, gather_blocks
+from torchekf.parameters import register_value, vector3
 
 __all__ = [
     "PoseObservationModel",
@@ -91,15 +92,6 @@ def pose_state_space(state_space: Manifold | Mapping | None) -> Manifold:
         "SE3Space() (the pose), or a ProductSpace with components 'p' (VectorSpace(3)) "
         f"and 'R' (SO3Space()), got {state_space!r}"
     )
-
-
-def _vector3(value, name: str) -> Tensor:
-    t = torch.as_tensor(value, dtype=torch.get_default_dtype())
-    if t.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {tuple(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} must be finite, got {t.tolist()}")
-    return t.clone()
 
 
 class PoseObservationModel(ObservationModel):
@@ -203,12 +195,8 @@ class PositionSensor(PoseObservationModel):
         state_space: Manifold | Mapping | None = None,
     ) -> None:
         super().__init__()
-        arm = _vector3(lever_arm, "lever_arm")
         self.learn_lever_arm = bool(learn_lever_arm)
-        if self.learn_lever_arm:
-            self.lever_arm = nn.Parameter(arm)
-        else:
-            self.register_buffer("lever_arm", arm)
+        register_value(self, "lever_arm", vector3(lever_arm, "lever_arm"), self.learn_lever_arm)
         self._set_state_space(state_space)
         self.measurement_space = VectorSpace(3)
         self.measurement_names = ("x", "y", "z")

@@ -56,6 +56,7 @@ from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import MotionModel
+from torchekf.parameters import register_value
 
 __all__ = ["QuadrotorDynamics", "quadrotor_state_space"]
 
@@ -121,17 +122,11 @@ class _MassInertia(nn.Module):
         self.learn_mass = bool(learn_mass)
         self.learn_inertia = bool(learn_inertia)
         log_m = torch.log(positive_scalar(mass, "mass"))
-        if self.learn_mass:
-            self.log_mass = nn.Parameter(log_m)
-        else:
-            self.register_buffer("log_mass", log_m)
+        register_value(self, "log_mass", log_m, self.learn_mass)
         J = inertia_tensor(inertia)
         self.diagonal_inertia = J.ndim == 1
         if self.diagonal_inertia:
-            if self.learn_inertia:
-                self.log_inertia = nn.Parameter(torch.log(J))
-            else:
-                self.register_buffer("log_inertia", torch.log(J))
+            register_value(self, "log_inertia", torch.log(J), self.learn_inertia)
         else:
             if self.learn_inertia:
                 raise ValueError("learn_inertia needs a diagonal inertia (3,)")

@@ -29,11 +29,12 @@ import math
 from collections.abc import Sequence
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.manifolds import VectorSpace, wrap_angle
 from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.models.diffdrive import PLANAR_POSE
+from torchekf.parameters import register_value
 
 __all__ = ["RangeSensor", "BearingSensor", "RangeBearingSensor"]
 
@@ -77,10 +78,7 @@ class _PlanarLandmarkSensor(ObservationModel):
             )
         self.register_buffer("landmarks", lm)
         self.learn_sensor_offset = bool(learn_sensor_offset)
-        if self.learn_sensor_offset:
-            self.sensor_offset = nn.Parameter(offset)
-        else:
-            self.register_buffer("sensor_offset", offset)
+        register_value(self, "sensor_offset", offset, self.learn_sensor_offset)
         self.max_range = None if max_range is None else float(max_range)
         self.min_range = float(min_range)
         self.state_space = PLANAR_POSE

@@ -34,7 +34,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from torchekf.extrinsics import check_transform
 from torchekf.lie import se3
@@ -42,6 +42,7 @@ from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import check_landmarks
 from torchekf.models.camera import PinholeIntrinsics, as_intrinsics
 from torchekf.models.pose_sensors import PoseObservationModel
+from torchekf.parameters import register_value
 
 __all__ = ["PoseCamera", "StereoCamera"]
 
@@ -199,10 +200,7 @@ class StereoCamera(PoseCamera):
             raise ValueError(f"baseline must be a finite number > 0 (meters), got {baseline!r}")
         log_b = torch.tensor(math.log(b), dtype=self.landmarks.dtype)
         self.learn_baseline = bool(learn_baseline)
-        if self.learn_baseline:
-            self.log_baseline = nn.Parameter(log_b)
-        else:
-            self.register_buffer("log_baseline", log_b)
+        register_value(self, "log_baseline", log_b, self.learn_baseline)
         self.measurement_space = VectorSpace(3)
         self.measurement_names = ("u", "v", "disparity")
 
