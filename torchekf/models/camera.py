@@ -17,6 +17,7 @@ The inverse "mapping function" (Camera-EKF §4) lifts (u, v, depth) back to the 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -33,6 +34,7 @@ __all__ = [
     "PinholeIntrinsics",
     "PinholeDepthCamera",
     "as_intrinsics",
+    "image_geometry",
     "planar_sensor_points",
     "planar_sensor_to_world",
     "project_with_depth",
@@ -203,6 +205,26 @@ def yaw_rotation(theta: Tensor) -> Tensor:
     )
 
 
+def image_geometry(
+    image_size: Sequence[float], depth_range: Sequence[float]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Validate a camera's image size (width, height) > 0 and depth range 0 < min < max.
+
+    Returns:
+        ``((width, height), (min, max))`` as floats.
+    """
+    if len(image_size) != 2 or not all(
+        math.isfinite(float(s)) and float(s) > 0 for s in image_size
+    ):
+        raise ValueError(f"image_size must be (width, height) > 0, got {image_size!r}")
+    if len(depth_range) != 2 or not 0 < float(depth_range[0]) < float(depth_range[1]):
+        raise ValueError(f"depth_range must be (min, max) with 0 < min < max, got {depth_range!r}")
+    return (float(image_size[0]), float(image_size[1])), (
+        float(depth_range[0]),
+        float(depth_range[1]),
+    )
+
+
 def planar_sensor_points(
     state: Tensor, landmarks: Tensor, extrinsic: Tensor
 ) -> tuple[Tensor, Tensor]:
@@ -281,17 +303,10 @@ class PinholeDepthCamera(ObservationModel):
     ) -> None:
         super().__init__()
         lm = check_landmarks(landmarks)
-        if len(image_size) != 2 or min(image_size) <= 0:
-            raise ValueError(f"image_size must be (width, height) > 0, got {image_size!r}")
-        if len(depth_range) != 2 or not 0 < depth_range[0] < depth_range[1]:
-            raise ValueError(
-                f"depth_range must be (min, max) with 0 < min < max, got {depth_range!r}"
-            )
+        self.image_size, self.depth_range = image_geometry(image_size, depth_range)
         self.register_buffer("landmarks", lm)
         self.register_buffer("extrinsic", check_transform(extrinsic, "extrinsic").to(lm.dtype))
         self.intrinsics = as_intrinsics(intrinsics, learn_intrinsics, learn_skew)
-        self.image_size = (float(image_size[0]), float(image_size[1]))
-        self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.state_space = PLANAR_POSE
         self.measurement_space = VectorSpace(3)
         self.measurement_names = ("u", "v", "depth")

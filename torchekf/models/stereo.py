@@ -40,7 +40,7 @@ from torchekf.extrinsics import check_transform
 from torchekf.lie import se3
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import check_landmarks
-from torchekf.models.camera import PinholeIntrinsics, as_intrinsics
+from torchekf.models.camera import PinholeIntrinsics, as_intrinsics, image_geometry
 from torchekf.models.pose_sensors import PoseObservationModel
 from torchekf.parameters import register_value
 
@@ -79,19 +79,10 @@ class PoseCamera(PoseObservationModel):
         lm = check_landmarks(landmarks)
         if extrinsic is None:
             extrinsic = torch.eye(4, dtype=lm.dtype)
-        if len(image_size) != 2 or not all(
-            math.isfinite(float(s)) and float(s) > 0 for s in image_size
-        ):
-            raise ValueError(f"image_size must be (width, height) > 0, got {image_size!r}")
-        if len(depth_range) != 2 or not 0 < float(depth_range[0]) < float(depth_range[1]):
-            raise ValueError(
-                f"depth_range must be (min, max) with 0 < min < max, got {depth_range!r}"
-            )
+        self.image_size, self.depth_range = image_geometry(image_size, depth_range)
         self.register_buffer("landmarks", lm)
         self.register_buffer("extrinsic", check_transform(extrinsic, "extrinsic").to(lm.dtype))
         self.intrinsics = as_intrinsics(intrinsics, learn_intrinsics, learn_skew)
-        self.image_size = (float(image_size[0]), float(image_size[1]))
-        self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self._set_state_space(state_space)
         self.num_landmarks = lm.shape[0]
 
