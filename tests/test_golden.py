@@ -1,0 +1,52 @@
+"""Behaviour pinned across refactors: every config and every built-in sensor, rebuilt from
+its spec, simulates the same data and filters it to the same means, covariances,
+log-likelihoods, NIS and gradients (w.r.t. every learnable parameter) as the golden
+outputs in ``tests/data/golden`` (written by ``tests/golden/make_golden.py``), to 1e-12.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from golden.make_golden import FORMS, ROOT, run
+from golden.scenarios import CONFIGS, SCENARIOS, golden_path
+from safetensors.torch import load_file
+
+from torchekf.sim import simulate_from_spec
+from torchekf.spec import build_filter
+
+TOL = {"rtol": 1e-12, "atol": 1e-12}
+NAMES = sorted(SCENARIOS())
+
+
+def test_every_config_has_a_golden_scenario():
+    configs = {p.stem for p in CONFIGS.glob("*.yaml")}
+    assert configs, f"no config found in {CONFIGS}"
+    assert configs <= set(NAMES)
+    for name in NAMES:
+        assert golden_path(name).is_file(), f"missing golden file for {name}"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_simulation_matches_golden(name):
+    spec, sim = SCENARIOS()[name]
+    golden = load_file(str(golden_path(name)))
+    data, _ = simulate_from_spec(sim, base_dir=ROOT / "configs")
+    stored = {k[5:]: v for k, v in golden.items() if k.startswith("data.")}
+    assert set(data) == set(stored)
+    for key, value in data.items():
+        torch.testing.assert_close(value, stored[key], equal_nan=True, msg=key, **TOL)
+
+
+@pytest.mark.parametrize("form", FORMS)
+@pytest.mark.parametrize("name", NAMES)
+def test_filter_outputs_and_gradients_match_golden(name, form):
+    spec, _ = SCENARIOS()[name]
+    golden = load_file(str(golden_path(name)))
+    data = {k[5:]: v for k, v in golden.items() if k.startswith("data.")}
+    ekf = build_filter(spec, base_dir=ROOT / "configs", dtype=torch.float64)
+    out = run(ekf, data, form)
+    expected = {k: v for k, v in golden.items() if k.startswith(f"{form}.")}
+    assert set(out) == set(expected), "outputs or learnable parameters differ"
+    for key, value in out.items():
+        torch.testing.assert_close(value, expected[key], msg=key, **TOL)
