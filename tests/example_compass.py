@@ -7,8 +7,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from torchekf.manifolds import VectorSpace, wrap_angle
-from torchekf.models import ObservationModel
-from torchekf.models.diffdrive import PLANAR_POSE
+from torchekf.models import PLANAR_POSE, ObservationModel
 
 
 class Compass(ObservationModel):

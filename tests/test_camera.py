@@ -12,7 +12,7 @@ from helpers import camera_extrinsic, camera_filter
 from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
 from torchekf.lie import se3
 from torchekf.models import ObservationModel, PinholeDepthCamera, PinholeIntrinsics
-from torchekf.models.camera import project_with_depth
+from torchekf.models.camera import project_pinhole_depth
 
 
 def test_extrinsic_from_urdf_by_hand_and_against_pytorch_kinematics():
@@ -42,7 +42,7 @@ def test_extrinsic_from_urdf_by_hand_and_against_pytorch_kinematics():
 
 def test_projection_by_hand():
     intr = torch.tensor([500.0, 400.0, 320.0, 240.0, 2.0])
-    z, _ = project_with_depth(torch.tensor([[0.0, 0.0, 4.0], [1.0, -0.5, 2.0]]), intr)
+    z, _ = project_pinhole_depth(torch.tensor([[0.0, 0.0, 4.0], [1.0, -0.5, 2.0]]), intr, 1e-6)
     torch.testing.assert_close(z[0], torch.tensor([320.0, 240.0, 4.0]))
     u = (500.0 * 1.0 + 2.0 * -0.5) / 2.0 + 320.0
     v = 400.0 * -0.5 / 2.0 + 240.0
@@ -136,7 +136,7 @@ def test_intrinsics_parameterisation_and_gradcheck():
     )
     pts = torch.tensor([[0.3, -0.2, 3.0], [1.0, 0.5, 6.0]])
     assert torch.autograd.gradcheck(
-        lambda k: project_with_depth(pts, k)[0], (intr.values().detach().requires_grad_(),)
+        lambda k: project_pinhole_depth(pts, k, 1e-6)[0], (intr.values().detach().requires_grad_(),)
     )
     with pytest.raises(ValueError, match="fx must be > 0"):
         PinholeIntrinsics(0.0, 1.0, 0.0, 0.0)

@@ -226,7 +226,7 @@ def test_camera_gradcheck_distortion_and_intrinsics():
 def test_camera_inverse_with_depth_round_trips():
     cam = camera(PRODUCT)
     x = random_states((2, 3), PRODUCT, seed=4)
-    p_c, _ = cam.camera_points(x)
+    p_c = cam.sensor_points(x, cam.landmarks)[0]
     back = cam.inverse(x, cam(x), p_c[..., 2])
     torch.testing.assert_close(back, cam.landmarks.expand(2, 3, -1, -1), rtol=0, atol=1e-10)
 

@@ -18,6 +18,25 @@ from torchekf.spec import build_filter
 TOL = {"rtol": 1e-12, "atol": 1e-12}
 NAMES = sorted(SCENARIOS())
 
+# Parameters renamed by the model contract (params format 2): sensor offsets and lever arms
+# are the translation of the sensor's mount. An offset (o_x, o_y) is the mount's x, y; its
+# z must get no gradient (a planar range / bearing does not see it).
+MOUNT = "mount.translation"
+
+
+def with_golden_names(out: dict[str, torch.Tensor], golden: set[str]) -> dict[str, torch.Tensor]:
+    """``out`` with the golden files' parameter names (see MOUNT)."""
+    result = {}
+    for key, value in out.items():
+        prefix = key.removesuffix(MOUNT)
+        if prefix != key and f"{prefix}sensor_offset" in golden:
+            assert value[2] == 0, f"{key}: the offset's z got a gradient"
+            key, value = f"{prefix}sensor_offset", value[:2]
+        elif prefix != key and f"{prefix}lever_arm" in golden:
+            key = f"{prefix}lever_arm"
+        result[key] = value
+    return result
+
 
 def test_every_config_has_a_golden_scenario():
     configs = {p.stem for p in CONFIGS.glob("*.yaml")}
@@ -45,7 +64,7 @@ def test_filter_outputs_and_gradients_match_golden(name, form):
     golden = load_file(str(golden_path(name)))
     data = {k[5:]: v for k, v in golden.items() if k.startswith("data.")}
     ekf = build_filter(spec, base_dir=ROOT / "configs", dtype=torch.float64)
-    out = run(ekf, data, form)
+    out = with_golden_names(run(ekf, data, form), set(golden))
     expected = {k: v for k, v in golden.items() if k.startswith(f"{form}.")}
     assert set(out) == set(expected), "outputs or learnable parameters differ"
     for key, value in out.items():

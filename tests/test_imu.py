@@ -149,11 +149,11 @@ def test_batched_equals_loop(batch):
 def test_gradcheck_lever_arm():
     gen = torch.Generator().manual_seed(2)
     imu = IMU(full_space(), lever_arm=[0.1, 0.2, 0.3], learn_lever_arm=True)
-    assert [n for n, _ in imu.named_parameters()] == ["lever_arm"]
+    assert [n for n, _ in imu.named_parameters()] == ["mount.translation"]
     x = random_state(imu.state_space, (3,), gen)
 
     def fn(arm):
-        return torch.func.functional_call(imu, {"lever_arm": arm}, (x,))
+        return torch.func.functional_call(imu, {"mount.translation": arm}, (x,))
 
     arm = imu.lever_arm.detach().clone().requires_grad_(True)
     assert torch.autograd.gradcheck(fn, (arm,))

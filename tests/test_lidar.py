@@ -88,7 +88,7 @@ def test_elevation_is_asin_of_height_over_range():
     lidar = RangeAzimuthElevationLidar(landmarks(8), extrinsic())
     x = states()
     z = lidar(x)
-    points, _ = lidar.lidar_points(x)
+    points = lidar.sensor_points(x, lidar.landmarks)[0]
     torch.testing.assert_close(z[..., 2], torch.asin(points[..., 2] / z[..., 0]))
     torch.testing.assert_close(z[..., 0], torch.linalg.vector_norm(points, dim=-1))
     torch.testing.assert_close(z[..., 1], torch.atan2(points[..., 1], points[..., 0]))

@@ -141,5 +141,5 @@ def test_bad_arguments():
         DifferentialDrive("rk4")
     with pytest.raises(ValueError, match="axle_length must be > 0"):
         DifferentialDrive(control="wheel_speeds")
-    with pytest.raises(ValueError, match="wheelbase must be > 0"):
+    with pytest.raises(ValueError, match="wheelbase must be a finite number > 0"):
         Ackermann(0.0)

@@ -180,18 +180,18 @@ def test_index_equals_gathering():
 
 def test_lever_arm_gradcheck_and_learnable_flag():
     gps = PositionSensor([0.4, -0.3, 0.8], learn_lever_arm=True)
-    assert [n for n, _ in gps.named_parameters()] == ["lever_arm"]
+    assert [n for n, _ in gps.named_parameters()] == ["mount.translation"]
     assert list(PositionSensor().parameters()) == []
     x = random_states((3,), SE3Space(), seed=3)
     arm = gps.lever_arm.detach().clone().requires_grad_()
     for method in ("forward", "jacobian"):
         wrapped = Call(gps, method)
         assert torch.autograd.gradcheck(
-            lambda a, w=wrapped: functional_call(w, {"model.lever_arm": a}, (x,)), (arm,)
+            lambda a, w=wrapped: functional_call(w, {"model.mount.translation": a}, (x,)), (arm,)
         )
     # The gradient of the measurement w.r.t. the lever arm is R.
     jac = torch.autograd.functional.jacobian(
-        lambda a: functional_call(gps, {"lever_arm": a}, (x,)), arm
+        lambda a: functional_call(gps, {"mount.translation": a}, (x,)), arm
     )
     torch.testing.assert_close(jac[:, 0], SE3Space.rotation(x))
 
@@ -268,7 +268,7 @@ def test_bad_arguments():
         LandmarkPositionSensor([[0.0, math.inf, 0.0]])
     with pytest.raises(ValueError, match="extrinsic must be a 4x4 matrix"):
         LandmarkPositionSensor(LANDMARKS, torch.eye(3))
-    with pytest.raises(ValueError, match="max_range must be a finite number > 0"):
+    with pytest.raises(ValueError, match="max_range must be > min_range"):
         LandmarkPositionSensor(LANDMARKS, max_range=-1.0)
     with pytest.raises(ValueError, match=r"state must have shape \(\*B, 15\)"):
         make("gps", PRODUCT)(torch.zeros(2, 12))

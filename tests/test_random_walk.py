@@ -97,7 +97,7 @@ def test_simulated_biases_are_random_walks_with_the_variance_of_q():
     sigma = torch.tensor([0.01, 0.01, 0.01, 0.05, 0.2])
     H = torch.zeros(2, 5)
     H[0, 0] = H[1, 1] = 1.0
-    sensor = LinearObservation(H)
+    sensor = LinearObservation(H, state_space=model.state_space)
     ekf = ExtendedKalmanFilter(
         model, DiagonalCovariance(sigma), {"pos": sensor}, {"pos": DiagonalCovariance([0.1, 0.1])}
     )

@@ -165,15 +165,17 @@ def test_gradcheck_wrt_state(cls):
 
 def test_learnable_sensor_offset_gradcheck():
     model = RangeBearingSensor(landmarks(4), sensor_offset=(0.2, -0.1), learn_sensor_offset=True)
-    assert isinstance(model.sensor_offset, torch.nn.Parameter)
+    # The offset (o_x, o_y) is the mount's translation (o_x, o_y, 0).
+    assert isinstance(model.mount.translation, torch.nn.Parameter)
     x = states(3)
 
-    offset = torch.tensor([0.2, -0.1], requires_grad=True)
+    offset = torch.tensor([0.2, -0.1, 0.0], requires_grad=True)
     assert torch.autograd.gradcheck(
-        lambda o: functional_call(model, {"sensor_offset": o}, (x,)), (offset,)
+        lambda o: functional_call(model, {"mount.translation": o}, (x,)), (offset,)
     )
     model.jacobian(x)[1].sum().backward()
-    assert model.sensor_offset.grad is not None and model.sensor_offset.grad.abs().sum() > 0
+    grad = model.mount.translation.grad
+    assert grad is not None and grad[:2].abs().sum() > 0 and grad[2] == 0
 
 
 @pytest.mark.parametrize("cls", CLASSES)
@@ -187,7 +189,7 @@ def test_landmark_on_the_sensor_is_invalid_and_nan_free(cls):
     assert torch.equal(model.visible(x), model.valid(x))
     assert (z[:, 0] == 0).all() and (jac[:, 0] == 0).all()
     (z.sum() + jac.sum() + model(x).sum()).backward()
-    assert torch.isfinite(x.grad).all() and torch.isfinite(model.sensor_offset.grad).all()
+    assert torch.isfinite(x.grad).all() and torch.isfinite(model.mount.translation.grad).all()
     # The generic autodiff path agrees there (and is NaN-free as well).
     z_auto, jac_auto = ObservationModel.jacobian(model, x.detach())
     torch.testing.assert_close(jac, jac_auto, rtol=0, atol=1e-12)

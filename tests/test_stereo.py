@@ -266,7 +266,7 @@ def test_bad_arguments():
         StereoCamera(lms, INTRINSICS, 0.0)
     with pytest.raises(ValueError, match="baseline must be a finite number > 0"):
         StereoCamera(lms, INTRINSICS, math.inf)
-    with pytest.raises(ValueError, match="baseline must be a number > 0"):
+    with pytest.raises(ValueError, match="baseline must be a finite number > 0"):
         StereoCamera(lms, INTRINSICS, "wide")
     with pytest.raises(ValueError, match=r"landmarks must have shape \(K, 3\)"):
         StereoCamera(torch.zeros(0, 3), INTRINSICS, 0.1)

@@ -35,7 +35,8 @@ def test_every_config_runs_with_fast_dev_run(config, tmp_path):
     ekf, dt = load_params(tmp_path / "learned.yaml")
     assert dt == yaml.safe_load(config.read_text())["data"]["simulation"]["dt"]
     learned = cli.model.summary["learned"]
-    assert set(learned) == set(cli.model.summary["true"])
+    # Every learned value has its truth (the true filter also reports its fixed values).
+    assert learned and set(learned) <= set(cli.model.summary["true"])
 
 
 def test_unknown_config_key_is_an_error(tmp_path):

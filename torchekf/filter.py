@@ -193,23 +193,18 @@ def update(
             index = index[:, :kept]
             present = torch.gather(present, 1, index)
             measurement = gather_blocks(measurement, index)
-    pred, jac = model.jacobian(mean, index)
-    used = model.valid(mean, index) & present
+    pred, jac, valid = model.predict(mean, index)
+    used = valid & present
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
     z = torch.where(used[..., None], measurement, pred.detach())
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
-    blocks = weight.sum(-1)
-    count = blocks * m
-    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
-    if form == "covariance" or (form == "auto" and innov.shape[1] * m < d):
-        new_delta, new_cov, nis, logdet_s = _covariance_form(cov, jac, innov, weight, noise_chol)
-        logdet_s = logdet_s - (innov.shape[1] - blocks) * logdet_r
-    else:
-        new_delta, new_cov, nis, logdet_s = _information_form(cov, jac, innov, weight, noise_chol)
-        logdet_s = logdet_s + blocks * logdet_r
+    count = weight.sum(-1) * m
+    use_covariance = form == "covariance" or (form == "auto" and innov.shape[1] * m < d)
+    solve = _covariance_form if use_covariance else _information_form
+    new_delta, new_cov, nis, logdet_s = solve(cov, jac, innov, weight, noise_chol)
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
 
@@ -234,8 +229,7 @@ def _information_form(
     unused), weight m_i ``(B, K)``, noise_chol L_R ``(m, m)``.
 
     Returns:
-        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det A (B,))`` — add Σ m_i log det R
-        to the last for log det S.
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
     """
     batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
     chol_p = _cholesky(cov, "the predicted covariance P")
@@ -254,7 +248,8 @@ def _information_form(
     delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
     nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
     logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, w_t.mT @ w_t, nis, logdet_a
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    return delta, w_t.mT @ w_t, nis, logdet_a + weight.sum(-1) * logdet_r
 
 
 def _covariance_form(
@@ -265,8 +260,8 @@ def _covariance_form(
     Args: as :func:`_information_form`.
 
     Returns:
-        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))`` where S includes R for
-        the unused blocks too — subtract their log det R.
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks
+        (the stacked S also holds R for the unused ones; their log det R is removed).
     """
     batch, k, m = innov.shape
     d = cov.shape[-1]
@@ -284,7 +279,8 @@ def _covariance_form(
     new_cov = symmetrize(a @ cov @ a.mT + gain_t.mT @ noise @ gain_t)
     nis = white_y.pow(2).sum((-1, -2))
     logdet_s = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, new_cov, nis, logdet_s
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    return delta, new_cov, nis, logdet_s - (k - weight.sum(-1)) * logdet_r
 
 
 def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
@@ -383,12 +379,13 @@ class ExtendedKalmanFilter(nn.Module):
                 "must have the same names"
             )
         for name, model in sensors.items():
-            if model.state_space.tangent_dim != d or model.state_space.dim != (
-                motion.state_space.dim
-            ):
+            # Equal spaces, not equal sizes: the update retracts in the filter's space, so
+            # a sensor that assumed another (e.g. no wrapped angle) would be silently wrong.
+            if model.state_space != motion.state_space:
                 raise ValueError(
-                    f"sensor {name!r} reads a state of dimension {model.state_space.dim}, "
-                    f"the motion model's state has dimension {motion.state_space.dim}"
+                    f"sensor {name!r} reads the state space {model.state_space!r}, but the "
+                    f"motion model's state space is {motion.state_space!r}; build the sensor "
+                    "with state_space=<the motion model's state_space>"
                 )
             if measurement_noise[name].dim != model.measurement_dim:
                 raise ValueError(
@@ -491,12 +488,16 @@ class ExtendedKalmanFilter(nn.Module):
         innov_covs: dict[str, list[Tensor]] = {name: [] for name in measurements}
         used: dict[str, list[Tensor]] = {name: [] for name in measurements}
         batch = controls.shape[0]
+        # The filter's sensor order, whatever the order of ``measurements``: sequential
+        # updates of nonlinear sensors do not commute.
+        order = [name for name in self.sensors if name in measurements]
         for t in range(controls.shape[1]):
             mean, cov = predict(mean, cov, self.motion, process_cov, controls[:, t], dt)
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
             count = controls.new_zeros(batch)
-            for name, z in measurements.items():
+            for name in order:
+                z = measurements[name]
                 mask = masks[name][:, t] if name in masks else None
                 res = update(
                     mean,

@@ -17,8 +17,10 @@ key                 shape               meaning
 **Params** — ``<stem>.yaml`` is a filter spec (see :mod:`torchekf.spec`) with every value
 resolved and learned values in place (noise as ``std`` and full ``matrix``, the camera
 extrinsic M with p_cam = M · p_robot, landmarks, intrinsics, ``dt``), and
-``<stem>.safetensors`` holds the same tensors (``Q``, ``R.<name>``, ``std.*``,
-``intrinsics.<name>``) plus the exact module state (``state.*``). Loading the pair
+``<stem>.safetensors`` holds the same tensors (``Q``, ``R.<name>``, ``std.*``, every
+declared calibration value as ``calibration.<owner>.<name>``, derived matrices such as
+``K.<camera>``, ``intrinsics.<camera>``, ``extrinsic.<sensor>``) plus the exact module
+state (``state.*``). The YAML carries ``format_version``. Loading the pair
 reproduces the filter bit for bit; the YAML alone reproduces it to float64 round-off.
 """
 
@@ -34,9 +36,17 @@ import yaml
 from torch import Tensor
 
 from torchekf.filter import ExtendedKalmanFilter, check_dt
+from torchekf.report import named_calibration
 from torchekf.spec import build_filter, filter_spec
 
-__all__ = ["load_data", "save_data", "export_params", "load_params", "SequenceData"]
+__all__ = [
+    "FORMAT_VERSION",
+    "SequenceData",
+    "export_params",
+    "load_data",
+    "load_params",
+    "save_data",
+]
 
 CONVENTIONS = {
     "time": "initial belief at step -1; step t predicts with controls[:, t], then updates",
@@ -46,6 +56,10 @@ CONVENTIONS = {
 }
 
 SequenceData = dict[str, Tensor]
+
+# Version 2: models declare their calibration; mounts (extrinsics, lever arms, sensor
+# offsets) are one module, so module states of version 1 do not load.
+FORMAT_VERSION = 2
 
 
 def save_data(path: str | Path, data: Mapping[str, Tensor]) -> None:
@@ -140,12 +154,11 @@ def _tensors_for_export(ekf: ExtendedKalmanFilter) -> dict[str, Tensor]:
     for name, noise in ekf.measurement_noise.items():
         tensors[f"R.{name}"] = noise.matrix()
         tensors[f"std.R.{name}"] = noise.std()
-        model = ekf.sensors[name]
-        if hasattr(model, "intrinsics"):
-            tensors[f"intrinsics.{name}"] = model.intrinsics.values()
-            tensors[f"K.{name}"] = model.intrinsics.matrix()
-        if hasattr(model, "extrinsic"):
-            tensors[f"extrinsic.{name}"] = model.extrinsic
+    for prefix, model in [("motion", ekf.motion), *ekf.sensors.items()]:
+        for kind, value in model.export_tensors().items():
+            tensors[f"{kind}.{prefix}"] = value
+    for prefix, calib in named_calibration(ekf):
+        tensors[f"calibration.{prefix}.{calib.name}"] = calib.value
     for key, value in ekf.state_dict().items():
         tensors[f"state.{key}"] = value
     return {k: v.detach().cpu().clone().contiguous() for k, v in tensors.items()}
@@ -171,7 +184,12 @@ def export_params(
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    spec = {"torchekf_version": __version__, "conventions": CONVENTIONS, **filter_spec(ekf, dt)}
+    spec = {
+        "format_version": FORMAT_VERSION,
+        "torchekf_version": __version__,
+        "conventions": CONVENTIONS,
+        **filter_spec(ekf, dt),
+    }
     if extra:
         spec["info"] = dict(extra)
     yaml_path, st_path = path.with_suffix(".yaml"), path.with_suffix(".safetensors")
@@ -200,6 +218,13 @@ def load_params(
         raise ValueError(f"{path} is not a params YAML mapping")
     spec = dict(spec)
     spec.pop("info", None)
+    version = spec.pop("format_version", None)
+    if version != FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has format_version {version!r}; this torchekf reads params files of "
+            f"format_version {FORMAT_VERSION} (files without one were written before the "
+            "model contract of torchekf 0.2, or are not torchekf params): re-export it"
+        )
     if "dt" not in spec:
         raise ValueError(f"{path} has no 'dt'")
     ekf = build_filter(spec, base_dir=path.parent, dtype=dtype)

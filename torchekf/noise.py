@@ -21,7 +21,7 @@ from abc import abstractmethod
 import torch
 from torch import Tensor, nn
 
-from torchekf.parameters import register_value
+from torchekf.parameters import Positive, register_value
 
 __all__ = ["Covariance", "DiagonalCovariance", "FullCovariance", "covariance_from_spec"]
 
@@ -89,7 +89,7 @@ class DiagonalCovariance(Covariance):
         self.learnable = bool(learnable)
         self.min_std = float(min_std)
         self.fixed = _fixed_indices(fixed, self.dim)
-        log_std = torch.log(std - self.min_std)
+        log_std = Positive(self.min_std).raw(std)
         register_value(self, "log_std", log_std, self.learnable)
         mask = torch.zeros(self.dim, dtype=torch.bool)
         mask[list(self.fixed)] = True
@@ -105,7 +105,7 @@ class DiagonalCovariance(Covariance):
 
     def std(self) -> Tensor:
         log_std = torch.where(self.fixed_mask, self.fixed_log_std, self.log_std)
-        return self.min_std + torch.exp(log_std)
+        return Positive(self.min_std)(log_std)
 
     def cholesky(self) -> Tensor:
         return torch.diag_embed(self.std())
@@ -153,13 +153,13 @@ class FullCovariance(Covariance):
         self.dim = matrix.shape[0]
         self.learnable = bool(learnable)
         self.min_diag = float(min_diag)
-        log_diag = torch.log(chol.diagonal() - self.min_diag)
+        log_diag = Positive(self.min_diag).raw(chol.diagonal())
         unit_lower = torch.tril(chol / chol.diagonal()[:, None], -1)
         register_value(self, "log_diag", log_diag, self.learnable)
         register_value(self, "unit_lower", unit_lower, self.learnable)
 
     def cholesky(self) -> Tensor:
-        diag = self.min_diag + torch.exp(self.log_diag)
+        diag = Positive(self.min_diag)(self.log_diag)
         eye = torch.eye(self.dim, dtype=diag.dtype, device=diag.device)
         return diag[:, None] * (torch.tril(self.unit_lower, -1) + eye)
 

@@ -8,8 +8,16 @@ import torch
 
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.noise import FullCovariance
+from torchekf.parameters import Calibration
 
-__all__ = ["parameter_values", "format_table", "position_rmse", "nis_ratio"]
+__all__ = [
+    "format_table",
+    "named_calibration",
+    "nis_ratio",
+    "parameter_entries",
+    "parameter_values",
+    "position_rmse",
+]
 
 
 def _names(obj, attr: str, count: int) -> list[str]:
@@ -36,44 +44,80 @@ def _std_entries(prefix: str, names: list[str], noise) -> list[tuple[str, float]
     return out
 
 
-@torch.no_grad()
-def parameter_values(ekf: ExtendedKalmanFilter) -> dict[str, float]:
-    """The values people tune: noise standard deviations, intrinsics, geometry.
+def named_calibration(ekf: ExtendedKalmanFilter) -> list[tuple[str, Calibration]]:
+    """Every declared calibration value of the filter's models, with its owner's prefix.
 
     Returns:
-        name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``camera.fx``
-        (σ held by a covariance's ``fixed`` indices end in `` (fixed)``;
-        a full covariance adds its correlations ``Q.corr[a,b]``),
-        ``stereo.baseline`` (a stereo camera's baseline b in meters), ``motion.wheelbase``.
+        ``(prefix, calibration)`` pairs: ``"motion"`` for the motion model, the sensor
+        name for each sensor, in the filter's order.
     """
-    out: dict[str, float] = {}
+    owners = [("motion", ekf.motion), *ekf.sensors.items()]
+    return [(prefix, c) for prefix, model in owners for c in model.calibration()]
+
+
+@torch.no_grad()
+def parameter_entries(ekf: ExtendedKalmanFilter) -> dict[str, tuple[float, str, bool]]:
+    """Every reported value with its unit and error style.
+
+    Returns:
+        key → ``(value, unit, relative_error)``; keys as in :func:`parameter_values`
+        (noise σ and correlations first, then every calibration value).
+    """
+    out: dict[str, tuple[float, str, bool]] = {}
     q_names = _names(ekf.motion, "tangent_names", ekf.tangent_dim)
     for key, value in _std_entries("Q", q_names, ekf.process_noise):
-        out[key] = value
+        out[key] = (value, "", ".corr[" not in key)
     for sensor, noise in ekf.measurement_noise.items():
-        model = ekf.sensors[sensor]
-        names = _names(model, "measurement_names", noise.dim)
+        names = _names(ekf.sensors[sensor], "measurement_names", noise.dim)
         for key, value in _std_entries(f"R.{sensor}", names, noise):
-            out[key] = value
-        if hasattr(model, "intrinsics"):
-            for key, value in model.intrinsics.spec().items():
-                out[f"{sensor}.{key}"] = value
-        baseline = getattr(model, "baseline", None)
-        if isinstance(baseline, torch.Tensor) and baseline.numel() == 1:
-            out[f"{sensor}.baseline"] = float(baseline)
-    for attr in ("wheelbase", "wheel_diameter", "axle_length"):
-        value = getattr(ekf.motion, attr, None)
-        if value is not None:
-            out[f"motion.{attr}"] = float(value)
+            out[key] = (value, "", ".corr[" not in key)
+    for prefix, calib in named_calibration(ekf):
+        for key, value in calib.entries():
+            out[f"{prefix}.{key}"] = (value, calib.unit, calib.relative_error)
     return out
+
+
+def parameter_values(ekf: ExtendedKalmanFilter, learnable_only: bool = False) -> dict[str, float]:
+    """The values people tune: noise standard deviations and every calibration value.
+
+    Args:
+        ekf: the filter.
+        learnable_only: keep, of the calibration values, only those being learned (the
+            noise σ are always listed; those held fixed end in `` (fixed)``).
+
+    Returns:
+        name → value, e.g. ``Q.std[x]``, ``R.camera.std[u]``, ``Q.corr[a,b]`` (full
+        covariances), ``camera.fx``, ``stereo.baseline``, ``motion.wheelbase``,
+        ``gps.lever_arm[x]``: ``<owner>.<calibration name>[<label>]`` for every value a
+        model declares in its ``calibration()``.
+    """
+    entries = parameter_entries(ekf)
+    if learnable_only:
+        learned = {
+            f"{prefix}.{key}"
+            for prefix, calib in named_calibration(ekf)
+            if calib.learnable
+            for key, _ in calib.entries()
+        }
+        noise = {k for k in entries if k.startswith(("Q.", "R."))}
+        entries = {k: v for k, v in entries.items() if k in learned | noise}
+    return {k: v[0] for k, v in entries.items()}
 
 
 def format_table(
     learned: Mapping[str, float],
     initial: Mapping[str, float] | None = None,
     true: Mapping[str, float] | None = None,
+    units: Mapping[str, tuple[str, bool]] | None = None,
 ) -> str:
-    """A text table parameter | true | initial | learned | error (when true is known)."""
+    """A text table parameter | true | initial | learned | error (when true is known).
+
+    Args:
+        learned, initial, true: name → value (:func:`parameter_values`).
+        units: name → ``(unit, relative_error)`` (from :func:`parameter_entries`): errors
+            in per cent where relative, else as a difference in the unit; without it,
+            per cent except correlations.
+    """
     header = ["parameter"] + (["true"] if true else []) + (["initial"] if initial else [])
     header += ["learned"] + (["error"] if true else [])
     rows = [header]
@@ -94,12 +138,12 @@ def format_table(
                 row.append("fixed")
             elif key not in true:
                 row.append("-")
-            elif key.endswith((".cx", ".cy", ".skew")):
-                row.append(f"{value - true[key]:+.3f} px")
-            elif ".corr[" in key:
-                row.append(f"{value - true[key]:+.3f}")
             else:
-                row.append(f"{100 * (value / true[key] - 1):+.2f} %")
+                unit, relative = (units or {}).get(key, ("", ".corr[" not in key))
+                if relative and true[key] != 0:
+                    row.append(f"{100 * (value / true[key] - 1):+.2f} %")
+                else:
+                    row.append(f"{value - true[key]:+.3f} {unit}".rstrip())
         rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import inspect
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,34 +33,8 @@ import torch
 
 from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter, check_dt
-from torchekf.models import (
-    IMU,
-    Ackermann,
-    BearingSensor,
-    ConstantVelocity,
-    DifferentialDrive,
-    EncoderDifferentialDrive,
-    LandmarkPositionSensor,
-    LinearMotion,
-    LinearObservation,
-    MotionModel,
-    ObservationModel,
-    PinholeDepthCamera,
-    PoseKinematics,
-    PositionSensor,
-    QuadrotorDynamics,
-    QuaternionKinematics,
-    RadialPinholeCamera,
-    RandomWalkStates,
-    RangeAzimuthElevationLidar,
-    RangeAzimuthLidar,
-    RangeBearingSensor,
-    RangeSensor,
-    RigidBodyDynamics,
-    RotationKinematics,
-    SE3Odometry,
-    StereoCamera,
-)
+from torchekf.models import MotionModel, ObservationModel
+from torchekf.models.base import constructor_arguments
 from torchekf.noise import covariance_from_spec
 
 __all__ = [
@@ -131,44 +104,20 @@ def _extrinsic(spec, path: str, base_dir: Path | None) -> torch.Tensor:
 
 
 def _from_signature(cls: type, spec: dict, path: str):
-    params = inspect.signature(cls).parameters
     kwargs = {k: v for k, v in spec.items() if k != "class"}
-    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        check_keys(kwargs, path, set(params))
+    accepted = constructor_arguments(cls)
+    if accepted is not None:
+        check_keys(kwargs, path, accepted)
     try:
         return cls(**kwargs)
     except TypeError as err:
         raise ConfigError(f"{path}: cannot build {cls.__name__}: {err}") from err
 
 
-MOTION_MODELS: dict[str, type] = {
-    "DifferentialDrive": DifferentialDrive,
-    "Ackermann": Ackermann,
-    "LinearMotion": LinearMotion,
-    "ConstantVelocity": ConstantVelocity,
-    "EncoderDifferentialDrive": EncoderDifferentialDrive,
-    "RotationKinematics": RotationKinematics,
-    "QuaternionKinematics": QuaternionKinematics,
-    "PoseKinematics": PoseKinematics,
-    "SE3Odometry": SE3Odometry,
-    "QuadrotorDynamics": QuadrotorDynamics,
-    "RigidBodyDynamics": RigidBodyDynamics,
-    "RandomWalkStates": RandomWalkStates,
-}
-OBSERVATION_MODELS: dict[str, type] = {
-    "PinholeDepthCamera": PinholeDepthCamera,
-    "LinearObservation": LinearObservation,
-    "RangeSensor": RangeSensor,
-    "BearingSensor": BearingSensor,
-    "RangeBearingSensor": RangeBearingSensor,
-    "RangeAzimuthLidar": RangeAzimuthLidar,
-    "RangeAzimuthElevationLidar": RangeAzimuthElevationLidar,
-    "PositionSensor": PositionSensor,
-    "LandmarkPositionSensor": LandmarkPositionSensor,
-    "StereoCamera": StereoCamera,
-    "RadialPinholeCamera": RadialPinholeCamera,
-    "IMU": IMU,
-}
+# The built-in models by class name: every public model class of torchekf registers
+# itself (see torchekf.models.base.Model).
+MOTION_MODELS: dict[str, type] = MotionModel.registry
+OBSERVATION_MODELS: dict[str, type] = ObservationModel.registry
 
 
 def _import_class(name: str, path: str) -> type:
@@ -200,7 +149,7 @@ def _build_model(
     if base is MotionModel and isinstance(spec.get("base"), dict):
         spec["base"] = _build_model(spec["base"], f"{path}.base", registry, base, base_dir)
     if state_space is not None and "state_space" not in spec:
-        if "state_space" in inspect.signature(cls).parameters:
+        if "state_space" in (constructor_arguments(cls) or ()):
             spec["state_space"] = state_space.spec()
     return _from_signature(cls, spec, path)
 
@@ -235,7 +184,15 @@ def build_filter(
 
 
 def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilter:
-    allowed = {"dt", "motion", "process_noise", "sensors", "torchekf_version", "conventions"}
+    allowed = {
+        "dt",
+        "motion",
+        "process_noise",
+        "sensors",
+        "torchekf_version",
+        "conventions",
+        "format_version",
+    }
     check_keys(spec, "filter", allowed, {"motion", "process_noise", "sensors"})
     if "dt" in spec:
         try:
@@ -283,9 +240,6 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
         ekf: the filter.
         dt: the step length the filter was trained at (written when given).
     """
-    for part in [ekf.motion, *ekf.sensors.values()]:
-        if not hasattr(part, "spec"):
-            raise TypeError(f"{type(part).__name__} has no spec() method; it cannot be exported")
     out: dict[str, Any] = {}
     if dt is not None:
         out["dt"] = check_dt(dt)

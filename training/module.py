@@ -10,7 +10,13 @@ import torch
 
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.io import export_params
-from torchekf.report import format_table, nis_ratio, parameter_values, position_rmse
+from torchekf.report import (
+    format_table,
+    nis_ratio,
+    parameter_entries,
+    parameter_values,
+    position_rmse,
+)
 from torchekf.spec import ConfigError, build_filter
 
 __all__ = ["EKFLearner", "LOSSES"]
@@ -106,7 +112,7 @@ class EKFLearner(L.LightningModule):
         self.ekf = build_filter(filter, dtype=DTYPES[dtype])
         if not any(p.requires_grad for p in self.ekf.parameters()):
             raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
-        self.initial_values = parameter_values(self.ekf)
+        self.initial_values = parameter_values(self.ekf, learnable_only=True)
         self.num_threads = num_threads
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
@@ -150,7 +156,7 @@ class EKFLearner(L.LightningModule):
             )
 
     def on_train_epoch_end(self) -> None:
-        values = parameter_values(self.ekf)
+        values = parameter_values(self.ekf, learnable_only=True)
         self.log_dict({k: float(v) for k, v in values.items()}, batch_size=1)
         shown = ", ".join(f"{k}={v:.5g}" for k, v in values.items())
         self.print(f"epoch {self.current_epoch}: {shown}")
@@ -196,9 +202,10 @@ class EKFLearner(L.LightningModule):
         dm = getattr(self.trainer, "datamodule", None)
         true_filter = getattr(dm, "true_filter", None)
         true_values = parameter_values(true_filter) if true_filter is not None else None
-        learned = parameter_values(self.ekf)
+        learned = parameter_values(self.ekf, learnable_only=True)
         self.summary = {"learned": learned, "initial": self.initial_values, "true": true_values}
-        lines = ["", format_table(learned, self.initial_values, true_values)]
+        units = {k: (unit, rel) for k, (_, unit, rel) in parameter_entries(self.ekf).items()}
+        lines = ["", format_table(learned, self.initial_values, true_values, units)]
         val = getattr(dm, "val_data", None)
         if val is not None:
             metrics = self.evaluate(self.ekf, val)

@@ -4,15 +4,22 @@ from torchekf.models.ackermann import Ackermann
 from torchekf.models.base import (
     FunctionMotionModel,
     FunctionObservationModel,
+    Model,
     MotionModel,
     ObservationModel,
 )
-from torchekf.models.camera import PinholeDepthCamera, PinholeIntrinsics
+from torchekf.models.camera import CameraSensor, PinholeDepthCamera, PinholeIntrinsics
 from torchekf.models.diffdrive import DifferentialDrive
 from torchekf.models.distortion import RadialPinholeCamera
 from torchekf.models.encoders import EncoderDifferentialDrive
+from torchekf.models.frames import PLANAR_POSE, Mount, PlanarFrame, PoseFrame, SE3Frame, pose_frame
 from torchekf.models.imu import IMU
-from torchekf.models.lidar import RangeAzimuthElevationLidar, RangeAzimuthLidar
+from torchekf.models.landmark import LandmarkSensor
+from torchekf.models.lidar import (
+    PlanarRangeBearing,
+    RangeAzimuthElevationLidar,
+    RangeAzimuthLidar,
+)
 from torchekf.models.linear import ConstantVelocity, LinearMotion, LinearObservation
 from torchekf.models.pose_dynamics import RigidBodyDynamics
 from torchekf.models.pose_sensors import LandmarkPositionSensor, PositionSensor
@@ -28,8 +35,10 @@ from torchekf.models.rigid_body import (
 from torchekf.models.stereo import StereoCamera
 
 __all__ = [
+    "PLANAR_POSE",
     "Ackermann",
     "BearingSensor",
+    "CameraSensor",
     "ConstantVelocity",
     "DifferentialDrive",
     "EncoderDifferentialDrive",
@@ -37,12 +46,18 @@ __all__ = [
     "FunctionObservationModel",
     "IMU",
     "LandmarkPositionSensor",
+    "LandmarkSensor",
     "LinearMotion",
     "LinearObservation",
+    "Model",
     "MotionModel",
+    "Mount",
     "ObservationModel",
     "PinholeDepthCamera",
     "PinholeIntrinsics",
+    "PlanarFrame",
+    "PlanarRangeBearing",
+    "PoseFrame",
     "PoseKinematics",
     "PositionSensor",
     "QuadrotorDynamics",
@@ -55,6 +70,8 @@ __all__ = [
     "RangeSensor",
     "RigidBodyDynamics",
     "RotationKinematics",
+    "SE3Frame",
     "SE3Odometry",
     "StereoCamera",
+    "pose_frame",
 ]

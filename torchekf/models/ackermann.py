@@ -10,8 +10,9 @@ import torch
 from torch import Tensor
 
 from torchekf.models.base import MotionModel
-from torchekf.models.diffdrive import PLANAR_POSE, planar_step, planar_step_jacobian
-from torchekf.parameters import register_value
+from torchekf.models.diffdrive import planar_step, planar_step_jacobian
+from torchekf.models.frames import PLANAR_POSE
+from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["Ackermann"]
 
@@ -31,8 +32,7 @@ class Ackermann(MotionModel):
         self, wheelbase: float, integration: str = "exact", learn_wheelbase: bool = False
     ) -> None:
         super().__init__()
-        if not wheelbase > 0:
-            raise ValueError(f"wheelbase must be > 0 (meters), got {wheelbase!r}")
+        wheelbase = positive_float(wheelbase, "wheelbase", "meters")
         if integration not in ("exact", "euler"):
             raise ValueError(f"integration must be 'exact' or 'euler', got {integration!r}")
         self.integration = integration
@@ -41,13 +41,18 @@ class Ackermann(MotionModel):
         self.control_dim = 2
         self.tangent_names = ("x", "y", "theta")
         self.position_indices = (0, 1)
-        log_l = torch.log(torch.as_tensor(float(wheelbase)))
+        log_l = Positive().raw(torch.tensor(wheelbase))
         register_value(self, "log_wheelbase", log_l, self.learn_wheelbase)
 
     @property
     def wheelbase(self) -> Tensor:
         """L (0-d tensor)."""
-        return torch.exp(self.log_wheelbase)
+        return Positive()(self.log_wheelbase)
+
+    def calibration(self) -> list[Calibration]:
+        return [
+            Calibration("wheelbase", self.wheelbase, "m", self.learn_wheelbase, arg="wheelbase")
+        ]
 
     def yaw_rate(self, control: Tensor) -> Tensor:
         """ω = v tan φ / L. Args: control ``(*B, 2)``. Returns ``(*B,)``."""
@@ -60,11 +65,3 @@ class Ackermann(MotionModel):
         v, omega = control[..., 0], self.yaw_rate(control)
         jac, _, _ = planar_step_jacobian(state, v, omega, dt, self.integration)
         return planar_step(state, v, omega, dt, self.integration), jac
-
-    def spec(self) -> dict:
-        return {
-            "class": "Ackermann",
-            "wheelbase": float(self.wheelbase.detach()),
-            "integration": self.integration,
-            "learn_wheelbase": self.learn_wheelbase,
-        }

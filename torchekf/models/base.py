@@ -1,4 +1,4 @@
-"""Base classes of motion and observation models.
+"""Base classes of motion and observation models: the model contract.
 
 A model is an ``nn.Module`` whose ``forward`` is batched over leading dimensions.
 Jacobians are taken in the tangent space of the state, *per sample*:
@@ -11,19 +11,40 @@ with analytic expressions; a user model may implement ``forward`` only and gets 
 generic path, ``torch.func.vmap(torch.func.jacfwd(...))`` over a single-sample function
 (never a Jacobian across the batch). Both keep the Jacobian in the autograd graph, so
 gradients of a loss reach every parameter through F and H.
+
+Everything the rest of the library asks of a model is declared here:
+
+* ``state_space`` (and ``measurement_space``), ``tangent_names`` /
+  ``measurement_names`` (labels in reports);
+* :meth:`Model.calibration` — the model's named values (noise aside) with units and
+  whether each is learned: the report, the export and the reload loop over it;
+* :meth:`Model.spec` — a plain-data description that rebuilds the model: its
+  constructor arguments, recorded when it was built, with the current (learned) values
+  of its calibration in place. A user model gets it without writing anything, as long
+  as its constructor arguments are plain data (numbers, strings, lists, tensors, spaces
+  or modules that have a ``spec()``);
+* a registry of the built-in models by class name (:data:`MotionModel.registry`,
+  :data:`ObservationModel.registry`), which configs and the test suite use.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+import inspect
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 from torch.func import jacfwd, vmap
 
 from torchekf.manifolds import Manifold, VectorSpace
+from torchekf.parameters import Calibration
 
 __all__ = [
+    "Model",
+    "constructor_arguments",
     "MotionModel",
     "ObservationModel",
     "FunctionMotionModel",
@@ -72,7 +93,138 @@ def _flatten_batch(t: Tensor, event_dims: int) -> tuple[Tensor, torch.Size]:
     return t.reshape((-1,) + tuple(t.shape[t.ndim - event_dims :])), batch
 
 
-class MotionModel(nn.Module):
+def plain_data(value: Any, where: str) -> Any:
+    """``value`` as YAML-ready plain data (tensors → nested lists, spaces and modules →
+    their ``spec()``), or a TypeError naming ``where``."""
+    if isinstance(value, Tensor):
+        return value.detach().cpu().tolist()
+    if isinstance(value, Manifold):
+        return value.spec()
+    if isinstance(value, nn.Module) and callable(getattr(value, "spec", None)):
+        return value.spec()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (list, tuple)):
+        return [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, Mapping):
+        return {str(k): plain_data(v, f"{where}.{k}") for k, v in value.items()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(
+        f"{where} is a {type(value).__name__}, not plain data (numbers, strings, lists, "
+        "tensors, spaces or modules with spec()); the model cannot be exported"
+    )
+
+
+class Model(nn.Module):
+    """Common base of motion and observation models (module docstring: the contract).
+
+    Subclasses are registered by class name when they live in ``torchekf`` and are
+    neither private (``_Name``) nor declared with ``register=False``.
+    """
+
+    registry: ClassVar[dict[str, type]] = {}
+
+    def __init_subclass__(cls, register: bool = True, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is not None:
+            cls.__init__ = _recording_init(init)
+        if register and cls.__module__.startswith("torchekf.") and not cls.__name__.startswith("_"):
+            cls.registry[cls.__name__] = cls
+
+    def calibration(self) -> list[Calibration]:
+        """The model's named values (not its noise): units, learnable flags, spec keys.
+
+        Returns:
+            A list of :class:`~torchekf.parameters.Calibration`; empty by default.
+        """
+        return []
+
+    def export_tensors(self) -> dict[str, Tensor]:
+        """Derived matrices that deployed filters read (e.g. a camera's K), by kind; the
+        export writes each as ``<kind>.<owner>``. Empty by default."""
+        return {}
+
+    def spec_overrides(self) -> dict[str, Any]:
+        """Constructor arguments whose current values differ from the recorded ones: by
+        default every calibration value that names its ``arg``."""
+        return {c.arg: plain_data(c.value, c.arg) for c in self.calibration() if c.arg}
+
+    def spec(self) -> dict[str, Any]:
+        """A plain-data description that rebuilds this model with its current values.
+
+        ``{"class": name, **constructor arguments}``: the class is its registry name
+        (built-in) or its dotted import path; a constructor argument that is stored as a
+        child module of the same name (e.g. ``intrinsics``) is written as that module's
+        current ``spec()``; learned calibration values replace their arguments
+        (:meth:`spec_overrides`).
+        """
+        cls = type(self)
+        name = (
+            cls.__name__
+            if cls.registry.get(cls.__name__) is cls
+            else (f"{cls.__module__}.{cls.__qualname__}")
+        )
+        args = getattr(self, "_spec_args", None)
+        if args is None:
+            raise TypeError(f"{cls.__name__} was built without recording its arguments")
+        out: dict[str, Any] = {"class": name}
+        for key, value in args.items():
+            child = self._modules.get(key)
+            source = (
+                child if child is not None and callable(getattr(child, "spec", None)) else value
+            )
+            out[key] = plain_data(source, f"{cls.__name__}.{key}")
+        out.update(self.spec_overrides())
+        return out
+
+
+def constructor_arguments(cls: type) -> set[str] | None:
+    """The keyword arguments ``cls(...)`` accepts, following ``**kwargs`` that a
+    constructor passes on to its base class; None when they end in an open ``**kwargs``."""
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        params = list(inspect.signature(init).parameters.values())[1:]
+        names |= {p.name for p in params if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
+        if not any(p.kind is p.VAR_KEYWORD for p in params):
+            return names
+        if klass in (Model, nn.Module):
+            return None
+    return None
+
+
+def _recording_init(init: Callable) -> Callable:
+    """Wrap ``__init__`` so that the model records its bound constructor arguments.
+
+    The outermost ``__init__`` (the class actually built) finishes last, so its
+    arguments are the ones kept.
+    """
+    signature = inspect.signature(init)
+
+    @functools.wraps(init)
+    def wrapped(self, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        bound = signature.bind(self, *args, **kwargs)
+        bound.apply_defaults()
+        recorded = {}
+        for i, (key, value) in enumerate(bound.arguments.items()):
+            if i == 0:
+                continue
+            kind = signature.parameters[key].kind
+            if kind is inspect.Parameter.VAR_KEYWORD:
+                recorded.update(value)
+            elif kind is not inspect.Parameter.VAR_POSITIONAL:
+                recorded[key] = value
+        object.__setattr__(self, "_spec_args", recorded)
+
+    return wrapped
+
+
+class MotionModel(Model, register=False):
     """x_{t+1} = f(x_t, u_t, τ) on a state space.
 
     Subclasses set ``state_space`` and ``control_dim`` and implement :meth:`forward`.
@@ -82,6 +234,7 @@ class MotionModel(nn.Module):
         control_dim: size du of a control vector.
     """
 
+    registry: ClassVar[dict[str, type]] = {}
     state_space: Manifold
     control_dim: int
 
@@ -124,7 +277,7 @@ class MotionModel(nn.Module):
         return nxt.reshape(*batch, -1), jac.reshape(*batch, *jac.shape[-2:])
 
 
-class ObservationModel(nn.Module):
+class ObservationModel(Model, register=False):
     """z = h(x): K measurements of size m per state (K landmarks, or K = 1).
 
     Subclasses set ``state_space``, ``measurement_space``, ``num_landmarks`` and
@@ -134,6 +287,7 @@ class ObservationModel(nn.Module):
     false (the filter masks those entries).
     """
 
+    registry: ClassVar[dict[str, type]] = {}
     state_space: Manifold
     measurement_space: Manifold
     num_landmarks: int = 1
@@ -187,6 +341,19 @@ class ObservationModel(nn.Module):
         jac, z = vmap(single)(x)
         return z.reshape(*batch, *z.shape[-2:]), jac.reshape(*batch, *jac.shape[-3:])
 
+    def predict(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`jacobian` and :meth:`valid` together (models override it to share work).
+
+        Args:
+            state: ``(B, n)``.
+            index: optional block indices ``(B, K')``.
+
+        Returns:
+            ``(z (B, K, m), H (B, K, m, d), valid (B, K))`` (K' blocks with ``index``).
+        """
+        z, jac = self.jacobian(state, index)
+        return z, jac, self.valid(state, index)
+
     def valid(self, state: Tensor, index: Tensor | None = None) -> Tensor:
         """Where the prediction at ``state`` may be used in an update.
 
@@ -212,7 +379,7 @@ class ObservationModel(nn.Module):
         return self.valid(state)
 
 
-class FunctionMotionModel(MotionModel):
+class FunctionMotionModel(MotionModel, register=False):
     """Wrap a plain function ``f(state, control, dt) -> next_state`` as a motion model.
 
     The Jacobian comes from the generic per-sample ``torch.func`` path; ``f`` is written
@@ -244,7 +411,7 @@ class FunctionMotionModel(MotionModel):
         return vmap(lambda a, b: self.fn(a, b, dt))(x, u).reshape(*batch, -1)
 
 
-class FunctionObservationModel(ObservationModel):
+class FunctionObservationModel(ObservationModel, register=False):
     """Wrap a plain function ``h(state) -> (K, m)`` as an observation model.
 
     Args:

@@ -18,13 +18,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torchekf.manifolds import VectorSpace
 from torchekf.models.base import MotionModel
-from torchekf.parameters import register_value
+from torchekf.models.frames import PLANAR_POSE
+from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["DifferentialDrive", "planar_step", "planar_step_jacobian", "sinc"]
-
-PLANAR_POSE = VectorSpace(3, angle_indices=(2,))
 
 
 def sinc(a: Tensor) -> Tensor:
@@ -136,11 +134,8 @@ class DifferentialDrive(MotionModel):
             raise ValueError(f"integration must be 'exact' or 'euler', got {integration!r}")
         if control not in ("velocity", "wheel_speeds"):
             raise ValueError(f"control must be 'velocity' or 'wheel_speeds', got {control!r}")
-        if control == "wheel_speeds":
-            if axle_length is None or not axle_length > 0:
-                raise ValueError(
-                    f"axle_length must be > 0 with control='wheel_speeds', got {axle_length!r}"
-                )
+        if control == "wheel_speeds" and axle_length is None:
+            raise ValueError("axle_length must be > 0 with control='wheel_speeds', got None")
         self.integration = integration
         self.control = control
         self.learn_axle_length = bool(learn_axle_length)
@@ -149,15 +144,24 @@ class DifferentialDrive(MotionModel):
         self.tangent_names = ("x", "y", "theta")
         self.position_indices = (0, 1)
         if axle_length is not None:
-            log_axle = torch.log(torch.as_tensor(float(axle_length)))
-            register_value(self, "log_axle_length", log_axle, self.learn_axle_length)
+            axle = torch.tensor(positive_float(axle_length, "axle_length", "meters"))
+            register_value(self, "log_axle_length", Positive().raw(axle), self.learn_axle_length)
         else:
             self.log_axle_length = None
 
     @property
     def axle_length(self) -> Tensor | None:
         """ℓ (0-d tensor) or None."""
-        return None if self.log_axle_length is None else torch.exp(self.log_axle_length)
+        return None if self.log_axle_length is None else Positive()(self.log_axle_length)
+
+    def calibration(self) -> list[Calibration]:
+        if self.axle_length is None:
+            return []
+        return [
+            Calibration(
+                "axle_length", self.axle_length, "m", self.learn_axle_length, arg="axle_length"
+            )
+        ]
 
     def body_velocity(self, control: Tensor) -> tuple[Tensor, Tensor]:
         """(v, ω) from the control. Args: control ``(*B, 2)``. Returns two ``(*B,)``."""
@@ -174,14 +178,3 @@ class DifferentialDrive(MotionModel):
         v, omega = self.body_velocity(control)
         jac, _, _ = planar_step_jacobian(state, v, omega, dt, self.integration)
         return planar_step(state, v, omega, dt, self.integration), jac
-
-    def spec(self) -> dict:
-        out = {
-            "class": "DifferentialDrive",
-            "integration": self.integration,
-            "control": self.control,
-        }
-        if self.axle_length is not None:
-            out["axle_length"] = float(self.axle_length.detach())
-            out["learn_axle_length"] = self.learn_axle_length
-        return out

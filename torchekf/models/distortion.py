@@ -1,5 +1,4 @@
-"""Radial lens distortion, a distorted pinhole camera on a 3-D pose, and the spherical
-projection (lecture "Radial Distortion and Other Camera Models").
+"""Radial lens distortion, a distorted pinhole camera, and the spherical projection.
 
 Direction of the radial model
 -----------------------------
@@ -44,14 +43,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchekf.manifolds import Manifold, VectorSpace
-from torchekf.models.camera import PinholeIntrinsics
-from torchekf.models.stereo import PoseCamera
-from torchekf.parameters import register_value
+from torchekf.manifolds import VectorSpace
+from torchekf.models.camera import CameraSensor, PinholeIntrinsics, safe_depth
+from torchekf.models.frames import small_matmul, stack_matrix
+from torchekf.parameters import Calibration, finite_vector, register_value
 
 __all__ = [
     "distort",
@@ -175,34 +175,34 @@ def undistort(x_d: Tensor, a1, a2, iterations: int = 20) -> Tensor:
     return x_d / (1.0 + a1 * t + a2 * t * t)[..., None]
 
 
-class RadialPinholeCamera(PoseCamera):
-    """Pixels (u, v) of K known landmarks through a radially distorted pinhole lens.
+class RadialPinholeCamera(CameraSensor):
+    """Pixels (u, v) of K landmarks through a radially distorted pinhole lens.
 
-    On the SE(3) pose (alone or first in a product space), with p_c = M Rᵀ(m − p) as in
-    :mod:`torchekf.models.stereo`:
+    With p_c = (X, Y, Z) the landmark in the camera's optical frame:
 
         x_n = (X/Z, Y/Z),   x_d = distort(x_n, a₁, a₂)   (UNDISTORTED → DISTORTED),
-        u = f_x x_d + s y_d + c_x,   v = f_y y_d + c_y.
+        u = f_x x_d + s y_d + c_x,   v = f_y y_d + c_y,
 
-    Jacobian (chain rule) with P_X, P_Y, P_Z the rows of ∂p_c/∂ξ and D = ∂x_d/∂x_n
-    (:func:`distort_jacobian`):  N_x = (P_X − x_n P_Z)/Z, N_y = (P_Y − y_n P_Z)/Z,
-    H_u = f_x (D₀₀ N_x + D₀₁ N_y) + s (D₁₀ N_x + D₁₁ N_y),  H_v = f_y (D₁₀ N_x + D₁₁ N_y).
+    and J = ∂(u, v)/∂p_c = [[f_x, s], [0, f_y]] · D · N with D = ∂x_d/∂x_n
+    (:func:`distort_jacobian`) and N = ∂x_n/∂p_c = [[1/Z, 0, −x_n/Z], [0, 1/Z, −y_n/Z]].
 
-    ``valid``: Z > min depth and the radial map monotone up to the point's radius;
-    ``visible``: valid, Z < max depth and inside the image.
+    ``point_valid``: Z > min depth and the radial map monotone up to the point's radius;
+    ``point_visible``: valid, Z < max depth and inside the image. A monocular camera has
+    no mapping function of its own: :meth:`inverse` needs the depths.
 
     Args:
-        landmarks: world points m_k, ``(K, 3)``.
+        landmarks: the map ``(K, 3)``; None without a map (give ``num_landmarks``).
         intrinsics: a :class:`PinholeIntrinsics` or a mapping ``{fx, fy, cx, cy[, skew]}``.
         distortion: (a₁, a₂), dimensionless (normalised coordinates).
         extrinsic: M ``(4, 4)``, body → camera (p_cam = M p_body); default identity.
-        image_size, depth_range: as for :class:`~torchekf.models.stereo.PoseCamera`.
         learn_distortion: learn (a₁, a₂).
-        learn_intrinsics, learn_skew: see :func:`~torchekf.models.camera.as_intrinsics`.
-        state_space: ``SE3Space()`` (default), a ``ProductSpace`` with the pose first or
-            with components ``p`` (ℝ³) and ``R`` (SO3Space), or the spec of one
-            (:func:`~torchekf.models.pose_sensors.pose_state_space`).
+        **camera: the other arguments of :class:`~torchekf.models.camera.CameraSensor`
+            (image_size, depth_range, learn_intrinsics, learn_skew, learn_extrinsic,
+            state_space — ``SE3Space()`` by default —, num_landmarks).
     """
+
+    measurement_space = VectorSpace(2)
+    measurement_names = ("u", "v")
 
     def __init__(
         self,
@@ -210,33 +210,16 @@ class RadialPinholeCamera(PoseCamera):
         intrinsics: PinholeIntrinsics | Mapping,
         distortion: Sequence[float] = (0.0, 0.0),
         extrinsic=None,
-        image_size: Sequence[float] = (640, 480),
-        depth_range: Sequence[float] = (0.1, 20.0),
         learn_distortion: bool = True,
-        learn_intrinsics: bool | None = None,
-        learn_skew: bool | None = None,
-        state_space: Manifold | Mapping | None = None,
+        **camera: Any,
     ) -> None:
-        super().__init__(
-            landmarks,
-            intrinsics,
-            extrinsic,
-            image_size,
-            depth_range,
-            learn_intrinsics,
-            learn_skew,
-            state_space,
-        )
-        coeffs = torch.as_tensor(distortion, dtype=self.landmarks.dtype)
-        if coeffs.shape != (2,) or not torch.isfinite(coeffs).all():
-            raise ValueError(f"distortion must be two finite numbers (a1, a2), got {distortion!r}")
+        super().__init__(landmarks, intrinsics, extrinsic, **camera)
+        coeffs = finite_vector(distortion, "distortion", 2, " (a1, a2)")
         self.learn_distortion = bool(learn_distortion)
-        register_value(self, "distortion", coeffs.clone(), self.learn_distortion)
-        self.measurement_space = VectorSpace(2)
-        self.measurement_names = ("u", "v")
+        register_value(self, "distortion", coeffs, self.learn_distortion)
 
     def _normalised(self, p_c: Tensor) -> tuple[Tensor, Tensor]:
-        inv = 1.0 / self.safe_depth(p_c)
+        inv = 1.0 / safe_depth(p_c[..., 2], self.depth_range[0])
         return p_c[..., :2] * inv[..., None], inv
 
     def _pixels(self, x_d: Tensor) -> Tensor:
@@ -245,51 +228,31 @@ class RadialPinholeCamera(PoseCamera):
         v = fy * x_d[..., 1] + cy
         return torch.stack((u, v), -1)
 
-    def forward(self, state: Tensor) -> Tensor:
-        """z = (u, v), ``(*B, K, 2)``. Args: state ``(*B, n)``."""
-        p_c, _ = self.camera_points(state)
-        x_n, _ = self._normalised(p_c)
-        a1, a2 = self.distortion.unbind()
-        return self._pixels(distort(x_n, a1, a2))
-
-    def jacobian(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``(z (*B, K, 2), H (*B, K, 2, d))``; only the K' landmarks ``index`` when given."""
-        p_c, jac_p = self.camera_points(state, index)
-        x_n, inv = self._normalised(p_c)
+    def project_jacobian(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        x_n, inv = self._normalised(points)
         a1, a2 = self.distortion.unbind()
         x_d, dist = distort_jacobian(x_n, a1, a2)
         fx, fy, _, _, s = self.intrinsics.values().unbind(-1)
-        rows_x, rows_y, rows_z = jac_p.unbind(-2)
-        inv = inv[..., None]
-        n_x = (rows_x - x_n[..., 0:1] * rows_z) * inv
-        n_y = (rows_y - x_n[..., 1:2] * rows_z) * inv
-        d_x = dist[..., 0, 0:1] * n_x + dist[..., 0, 1:2] * n_y
-        d_y = dist[..., 1, 0:1] * n_x + dist[..., 1, 1:2] * n_y
-        jac = torch.stack((fx * d_x + s * d_y, fy * d_y), -2)
-        return self._pixels(x_d), self.embed(jac, self.pose(state)[0])
+        zero = torch.zeros_like(inv)
+        normal = stack_matrix([[inv, zero, -x_n[..., 0] * inv], [zero, inv, -x_n[..., 1] * inv]])
+        d_n = small_matmul(dist, normal)
+        jac = torch.stack((fx * d_n[..., 0, :] + s * d_n[..., 1, :], fy * d_n[..., 1, :]), -2)
+        return self._pixels(x_d), jac
 
-    def _valid_points(self, p_c: Tensor) -> Tensor:
-        x_n, _ = self._normalised(p_c)
+    def point_valid(self, points: Tensor) -> Tensor:
+        x_n, _ = self._normalised(points)
         a1, a2 = self.distortion.unbind()
         monotone = distortion_is_monotone(x_n.pow(2).sum(-1), a1, a2)
-        return (p_c[..., 2] > self.depth_range[0]) & monotone
+        return super().point_valid(points) & monotone
 
-    def valid(self, state: Tensor, index: Tensor | None = None) -> Tensor:
-        """In front (Z > min depth) and where the radial map is still monotone."""
-        p_c, _ = self.camera_points(state, index)
-        return self._valid_points(p_c)
-
-    def visible(self, state: Tensor) -> Tensor:
-        """Valid, nearer than the maximum depth and inside the image."""
-        p_c, _ = self.camera_points(state)
-        z = self.forward(state)
-        return self._valid_points(p_c) & self._in_front(p_c) & self._inside(z[..., 0], z[..., 1])
+    def point_visible(self, points: Tensor, measurement: Tensor) -> Tensor:
+        return super().point_visible(points, measurement) & self.point_valid(points)
 
     def inverse(self, state: Tensor, measurement: Tensor, depth: Tensor) -> Tensor:
         """World points from pixels and their depths Z (a monocular camera has no depth).
 
         y_d = (v − c_y)/f_y, x_d = (u − c_x − s y_d)/f_x, x_n = undistort(x_d),
-        p_c = Z (x_n, y_n, 1), m = R M⁻¹(p_c) + p.
+        p_c = Z (x_n, y_n, 1), then through the mount and the pose frame to the world.
 
         Args:
             state: ``(*B, n)``.
@@ -305,13 +268,23 @@ class RadialPinholeCamera(PoseCamera):
         a1, a2 = self.distortion.unbind()
         x_n = undistort(torch.stack((x_d, y_d), -1), a1, a2)
         p_c = torch.cat((x_n * depth[..., None], depth[..., None]), -1)
-        return self._lift(state, p_c)
+        q, _ = self.mount.to_body(p_c)
+        return self.frame.to_world(state, q)[0]
 
-    def spec(self) -> dict:
-        out = {"class": "RadialPinholeCamera", **self._spec_camera()}
-        out["distortion"] = self.distortion.detach().tolist()
-        out["learn_distortion"] = self.learn_distortion
-        return out
+    def calibration(self) -> list[Calibration]:
+        return [
+            *self.intrinsics.calibration(),
+            Calibration(
+                "distortion",
+                self.distortion,
+                "",
+                self.learn_distortion,
+                ("a1", "a2"),
+                relative_error=False,
+                arg="distortion",
+            ),
+            *self.mount_calibration(),
+        ]
 
 
 def _check_frame(frame: str) -> None:

@@ -22,21 +22,11 @@ import torch
 from torch import Tensor
 
 from torchekf.models.base import MotionModel
-from torchekf.models.diffdrive import PLANAR_POSE, planar_step, planar_step_jacobian
-from torchekf.parameters import register_value
+from torchekf.models.diffdrive import planar_step, planar_step_jacobian
+from torchekf.models.frames import PLANAR_POSE
+from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["EncoderDifferentialDrive"]
-
-
-def _positive(name: str, value, unit: str) -> float:
-    """``value`` as a float, or a ValueError naming ``name`` unless finite and > 0."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0{unit}, got {value!r}") from None
-    if not (math.isfinite(out) and out > 0):
-        raise ValueError(f"{name} must be a finite number > 0{unit}, got {value!r}")
-    return out
 
 
 class EncoderDifferentialDrive(MotionModel):
@@ -61,9 +51,9 @@ class EncoderDifferentialDrive(MotionModel):
         learn_axle_length: bool = False,
     ) -> None:
         super().__init__()
-        wheel_diameter = _positive("wheel_diameter", wheel_diameter, " (meters)")
-        axle_length = _positive("axle_length", axle_length, " (meters)")
-        ticks = _positive("ticks_per_revolution", ticks_per_revolution, "")
+        wheel_diameter = positive_float(wheel_diameter, "wheel_diameter", "meters")
+        axle_length = positive_float(axle_length, "axle_length", "meters")
+        ticks = positive_float(ticks_per_revolution, "ticks_per_revolution")
         if integration not in ("exact", "euler"):
             raise ValueError(f"integration must be 'exact' or 'euler', got {integration!r}")
         self.ticks_per_revolution = ticks
@@ -78,17 +68,17 @@ class EncoderDifferentialDrive(MotionModel):
             ("log_wheel_diameter", wheel_diameter, self.learn_wheel_diameter),
             ("log_axle_length", axle_length, self.learn_axle_length),
         ):
-            register_value(self, name, torch.log(torch.as_tensor(value)), learn)
+            register_value(self, name, Positive().raw(torch.tensor(value)), learn)
 
     @property
     def wheel_diameter(self) -> Tensor:
         """D (0-d tensor)."""
-        return torch.exp(self.log_wheel_diameter)
+        return Positive()(self.log_wheel_diameter)
 
     @property
     def axle_length(self) -> Tensor:
         """ℓ (0-d tensor)."""
-        return torch.exp(self.log_axle_length)
+        return Positive()(self.log_axle_length)
 
     @property
     def meters_per_tick(self) -> Tensor:
@@ -132,13 +122,16 @@ class EncoderDifferentialDrive(MotionModel):
         dw_dn = k / (self.axle_length * dt)
         return torch.stack((dv_dn * d_v - dw_dn * d_w, dv_dn * d_v + dw_dn * d_w), -1)
 
-    def spec(self) -> dict:
-        return {
-            "class": "EncoderDifferentialDrive",
-            "wheel_diameter": float(self.wheel_diameter.detach()),
-            "axle_length": float(self.axle_length.detach()),
-            "ticks_per_revolution": self.ticks_per_revolution,
-            "integration": self.integration,
-            "learn_wheel_diameter": self.learn_wheel_diameter,
-            "learn_axle_length": self.learn_axle_length,
-        }
+    def calibration(self) -> list[Calibration]:
+        return [
+            Calibration(
+                "wheel_diameter",
+                self.wheel_diameter,
+                "m",
+                self.learn_wheel_diameter,
+                arg="wheel_diameter",
+            ),
+            Calibration(
+                "axle_length", self.axle_length, "m", self.learn_axle_length, arg="axle_length"
+            ),
+        ]

@@ -42,7 +42,8 @@ from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, gather_blocks
-from torchekf.parameters import register_value, vector3
+from torchekf.models.frames import Mount, rotation_matrix
+from torchekf.parameters import Calibration, labels_for, vector3
 
 __all__ = ["IMU", "imu_state_space"]
 
@@ -53,18 +54,6 @@ def imu_state_space() -> ProductSpace:
     return ProductSpace(
         [("p", v3), ("R", SO3Space()), ("v", v3), ("omega", v3), ("b_g", v3), ("b_a", v3)]
     )
-
-
-def _rotation(value) -> Tensor:
-    if value is None:
-        return torch.eye(3)
-    R = torch.as_tensor(value, dtype=torch.get_default_dtype())
-    if R.shape != (3, 3) or not torch.isfinite(R).all():
-        raise ValueError(f"imu_rotation must be a finite (3, 3) matrix, got shape {tuple(R.shape)}")
-    eye = torch.eye(3, dtype=R.dtype)
-    if not torch.allclose(R.mT @ R, eye, atol=1e-6) or torch.linalg.det(R) <= 0:
-        raise ValueError("imu_rotation must be a rotation matrix (orthonormal, det +1)")
-    return R.clone()
 
 
 class IMU(ObservationModel):
@@ -134,9 +123,24 @@ class IMU(ObservationModel):
         self.gravity = float(gravity)
         if not self.gravity > 0:
             raise ValueError(f"gravity must be positive, got {gravity!r}")
-        self.register_buffer("imu_rotation", _rotation(imu_rotation))
-        self.learn_lever_arm = bool(learn_lever_arm)
-        register_value(self, "lever_arm", vector3(lever_arm, "lever_arm"), self.learn_lever_arm)
+        rotation_bi = (
+            None if imu_rotation is None else rotation_matrix(imu_rotation, "imu_rotation")
+        )
+        self.mount = Mount(
+            rotation=rotation_bi,
+            translation=vector3(lever_arm, "lever_arm"),
+            learn_translation=learn_lever_arm,
+        )
+
+    @property
+    def imu_rotation(self) -> Tensor:
+        """_B R_I ``(3, 3)``, IMU → body coordinates."""
+        return self.mount.rotation()
+
+    @property
+    def lever_arm(self) -> Tensor:
+        """r = _B p_I ``(3,)`` (the parameter itself when learnable)."""
+        return self.mount.translation
 
     def _get(self, state: Tensor, role: str) -> Tensor | None:
         name = self.names[role]
@@ -203,18 +207,19 @@ class IMU(ObservationModel):
             return z, H
         return gather_blocks(z, index), gather_blocks(H, index)
 
-    def spec(self) -> dict:
-        return {
-            "class": type(self).__name__,
-            "state_space": self.state_space.spec(),
-            "rotation": self.names["rotation"],
-            "omega": self.names["omega"],
-            "gyro_bias": self.names["gyro_bias"],
-            "accel_bias": self.names["accel_bias"],
-            "accel": self.names["accel"],
-            "angular_accel": self.names["angular_accel"],
-            "imu_rotation": self.imu_rotation.tolist(),
-            "lever_arm": self.lever_arm.detach().tolist(),
-            "gravity": self.gravity,
-            "learn_lever_arm": self.learn_lever_arm,
-        }
+    def spec_overrides(self) -> dict:
+        # The component names as resolved against the state space (None picks defaults).
+        return {**super().spec_overrides(), **self.names}
+
+    def calibration(self) -> list[Calibration]:
+        return [
+            Calibration(
+                "lever_arm",
+                self.lever_arm,
+                "m",
+                self.mount.learn_translation,
+                labels_for(3),
+                relative_error=False,
+                arg="lever_arm",
+            )
+        ]

@@ -8,10 +8,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 from torch import Tensor
 
-from torchekf.manifolds import VectorSpace
+from torchekf.lie_spaces import space_from_spec
+from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import MotionModel, ObservationModel
 
 __all__ = ["LinearMotion", "ConstantVelocity", "LinearObservation"]
@@ -62,13 +65,6 @@ class LinearMotion(MotionModel):
     def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
         return self.forward(state, control, dt), self.transition.expand(*state.shape[:-1], -1, -1)
 
-    def spec(self) -> dict:
-        return {
-            "class": "LinearMotion",
-            "transition": self.transition.tolist(),
-            "control_matrix": self.control_matrix.tolist(),
-        }
-
 
 class ConstantVelocity(MotionModel):
     """Constant velocity in ``num_axes`` axes; state (p_1..p_a, v_1..v_a), one dummy control.
@@ -108,22 +104,29 @@ class ConstantVelocity(MotionModel):
         f = self.transition(dt, state)
         return state @ f.mT, f.expand(*state.shape[:-1], -1, -1)
 
-    def spec(self) -> dict:
-        return {"class": "ConstantVelocity", "num_axes": self.num_axes}
-
 
 class LinearObservation(ObservationModel):
     """z = H x, a single block (K = 1).
 
     Args:
         matrix: H ``(m, n)``.
+        state_space: the state (default ℝⁿ); a filter needs it equal to its own, so a
+            state with angles (e.g. planar (x, y, θ)) passes it here.
     """
 
-    def __init__(self, matrix) -> None:
+    def __init__(self, matrix, state_space: Manifold | Mapping | None = None) -> None:
         super().__init__()
         h = _matrix(matrix, "matrix")
         self.register_buffer("matrix", h)
-        self.state_space = VectorSpace(h.shape[1])
+        space = VectorSpace(h.shape[1]) if state_space is None else state_space
+        if isinstance(space, Mapping):
+            space = space_from_spec(space)
+        if space.dim != h.shape[1] or space.tangent_dim != h.shape[1]:
+            raise ValueError(
+                f"matrix has {h.shape[1]} columns but state_space {space!r} has dimension "
+                f"{space.dim} (tangent {space.tangent_dim}); H acts on vector states"
+            )
+        self.state_space = space
         self.measurement_space = VectorSpace(h.shape[0])
         self.num_landmarks = 1
 
@@ -133,6 +136,3 @@ class LinearObservation(ObservationModel):
     def jacobian(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor]:
         # One block only: any index selects block 0.
         return self.forward(state), self.matrix.expand(*state.shape[:-1], 1, -1, -1)
-
-    def spec(self) -> dict:
-        return {"class": "LinearObservation", "matrix": self.matrix.tolist()}

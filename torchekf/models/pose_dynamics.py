@@ -150,12 +150,3 @@ class RigidBodyDynamics(_MassInertia, MotionModel):
         G = state.new_zeros(*batch, 12, 6)
         G[..., 6:, :] = dt * self._mass_inverse(state.dtype)
         return G
-
-    def spec(self) -> dict:
-        return {
-            "class": type(self).__name__,
-            "mass": float(self.mass),
-            "inertia": self._inertia_spec(),
-            "learn_mass": self.learn_mass,
-            "learn_inertia": self.learn_inertia,
-        }

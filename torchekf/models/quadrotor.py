@@ -56,7 +56,7 @@ from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import MotionModel
-from torchekf.parameters import register_value
+from torchekf.parameters import Calibration, Positive, register_value
 
 __all__ = ["QuadrotorDynamics", "quadrotor_state_space"]
 
@@ -121,12 +121,12 @@ class _MassInertia(nn.Module):
     def _set_mass_inertia(self, mass, inertia, learn_mass: bool, learn_inertia: bool) -> None:
         self.learn_mass = bool(learn_mass)
         self.learn_inertia = bool(learn_inertia)
-        log_m = torch.log(positive_scalar(mass, "mass"))
+        log_m = Positive().raw(positive_scalar(mass, "mass"))
         register_value(self, "log_mass", log_m, self.learn_mass)
         J = inertia_tensor(inertia)
         self.diagonal_inertia = J.ndim == 1
         if self.diagonal_inertia:
-            register_value(self, "log_inertia", torch.log(J), self.learn_inertia)
+            register_value(self, "log_inertia", Positive().raw(J), self.learn_inertia)
         else:
             if self.learn_inertia:
                 raise ValueError("learn_inertia needs a diagonal inertia (3,)")
@@ -135,7 +135,7 @@ class _MassInertia(nn.Module):
     @property
     def mass(self) -> Tensor:
         """m (scalar)."""
-        return torch.exp(self.log_mass)
+        return Positive()(self.log_mass)
 
     @property
     def inertia(self) -> Tensor:
@@ -152,10 +152,22 @@ class _MassInertia(nn.Module):
         eye = torch.eye(3, dtype=self.full_inertia.dtype, device=self.full_inertia.device)
         return torch.cholesky_solve(eye, torch.linalg.cholesky(self.full_inertia))
 
-    def _inertia_spec(self) -> list:
+    def calibration(self) -> list[Calibration]:
+        """m (kg) and the diagonal of J (kg m²; a full J is a fixed constructor value)."""
+        out = [Calibration("mass", self.mass, "kg", self.learn_mass, arg="mass")]
         if self.diagonal_inertia:
-            return torch.exp(self.log_inertia).tolist()
-        return self.full_inertia.tolist()
+            inertia = Positive()(self.log_inertia)
+            out.append(
+                Calibration(
+                    "inertia",
+                    inertia,
+                    "kg m^2",
+                    self.learn_inertia,
+                    ("xx", "yy", "zz"),
+                    arg="inertia",
+                )
+            )
+        return out
 
 
 def _check(t: Tensor, size: int, name: str, what: str) -> None:
@@ -290,14 +302,3 @@ class QuadrotorDynamics(_MassInertia, MotionModel):
     def hover_thrust(self) -> Tensor:
         """ρ = m g, the thrust that holds a level quadrotor at rest."""
         return self.mass * self.gravity
-
-    def spec(self) -> dict:
-        return {
-            "class": type(self).__name__,
-            "mass": float(self.mass),
-            "inertia": self._inertia_spec(),
-            "gravity": self.gravity,
-            "learn_mass": self.learn_mass,
-            "learn_inertia": self.learn_inertia,
-            "acceleration_state": self.acceleration_state,
-        }

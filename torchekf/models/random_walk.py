@@ -14,6 +14,7 @@ control Jacobian is G = (G_base; 0).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 
 import torch
 from torch import Tensor
@@ -21,6 +22,7 @@ from torch import Tensor
 from torchekf.lie_spaces import ProductSpace
 from torchekf.manifolds import VectorSpace
 from torchekf.models.base import MotionModel
+from torchekf.parameters import Calibration
 
 __all__ = ["RandomWalkStates"]
 
@@ -110,11 +112,6 @@ class RandomWalkStates(MotionModel):
         pad = G_base.new_zeros(*G_base.shape[:-2], extra, G_base.shape[-1])
         return torch.cat((G_base, pad), -2)
 
-    def spec(self) -> dict:
-        if not hasattr(self.base, "spec"):
-            raise TypeError(f"{type(self.base).__name__} has no spec() method")
-        return {
-            "class": type(self).__name__,
-            "base": self.base.spec(),
-            "states": dict(self.extra_sizes),
-        }
+    def calibration(self) -> list[Calibration]:
+        """The base model's values (its own spec carries them: no argument here)."""
+        return [replace(c, arg=None) for c in self.base.calibration()]

@@ -46,10 +46,6 @@ def _batch(state: Tensor, control: Tensor) -> torch.Size:
     return torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
 
 
-def _spec(model: MotionModel) -> dict:
-    return {"class": type(model).__name__}
-
-
 class RotationKinematics(MotionModel):
     """Orientation driven by body angular rates: R⁺ = R exp(τ ω^).
 
@@ -82,9 +78,6 @@ class RotationKinematics(MotionModel):
         _check_control(control, 3, "body angular rates ω")
         return (dt * so3.right_jacobian(dt * control)).expand(*_batch(state, control), 3, 3)
 
-    def spec(self) -> dict:
-        return _spec(self)
-
 
 class QuaternionKinematics(MotionModel):
     """Orientation as a unit quaternion: q⁺ = q ∘ exp([0, τ ω / 2]).
@@ -116,9 +109,6 @@ class QuaternionKinematics(MotionModel):
         """G = ``τ J_r(τ ω)``, shape ``(*B, 3, 3)``."""
         _check_control(control, 3, "body angular rates ω")
         return (dt * so3.right_jacobian(dt * control)).expand(*_batch(state, control), 3, 3)
-
-    def spec(self) -> dict:
-        return _spec(self)
 
 
 def _pose_step(state: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
@@ -166,9 +156,6 @@ class PoseKinematics(MotionModel):
         xi = self._xi(control, dt)
         return (dt * se3.right_jacobian(xi)).expand(*_batch(state, control), 6, 6)
 
-    def spec(self) -> dict:
-        return _spec(self)
-
 
 class SE3Odometry(MotionModel):
     """Odometry motion model x_{t+1} = x_t · u_t = T_t · ₜT_{t+1}.
@@ -212,6 +199,3 @@ class SE3Odometry(MotionModel):
         """G = ∂T⁺/∂ξ in the tangent at T⁺: ``J_r(ξ)``, shape ``(*B, 6, 6)``."""
         _check_control(control, 6, "the twist log(ₜT_{t+1}) = (v, ω)")
         return se3.right_jacobian(control).expand(*_batch(state, control), 6, 6)
-
-    def spec(self) -> dict:
-        return _spec(self)
