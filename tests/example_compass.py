@@ -1,6 +1,7 @@
 """A user-written sensor in one file, as the README's "write your own model" describes:
 a compass measuring the heading θ of a planar robot. No analytic Jacobian: the filter
-takes H from torch.func per sample. Used by tests/test_user_model.py."""
+takes H from torch.func per sample, and no spec(): the constructor arguments are
+recorded, so it exports and reloads by its dotted path. Used by tests/test_user_model.py."""
 
 from __future__ import annotations
 
@@ -26,6 +27,3 @@ class Compass(ObservationModel):
 
     def forward(self, state: Tensor) -> Tensor:
         return wrap_angle(state[..., 2:3] + self.bias)[..., None, :]
-
-    def spec(self) -> dict:
-        return {"class": "example_compass.Compass", "bias": self.bias}

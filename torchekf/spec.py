@@ -31,10 +31,10 @@ from typing import Any
 
 import torch
 
+from torchekf.arguments import constructor_arguments
 from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter, check_dt
 from torchekf.models import MotionModel, ObservationModel
-from torchekf.models.base import constructor_arguments
 from torchekf.noise import covariance_from_spec
 
 __all__ = [

@@ -1,5 +1,6 @@
 """Motion and observation models (batched ``nn.Module``s with per-sample Jacobians)."""
 
+from torchekf.frames import PLANAR_POSE, Mount, PlanarFrame, PoseFrame, SE3Frame, pose_frame
 from torchekf.models.ackermann import Ackermann
 from torchekf.models.base import (
     FunctionMotionModel,
@@ -12,7 +13,6 @@ from torchekf.models.camera import CameraSensor, PinholeDepthCamera, PinholeIntr
 from torchekf.models.diffdrive import DifferentialDrive
 from torchekf.models.distortion import RadialPinholeCamera
 from torchekf.models.encoders import EncoderDifferentialDrive
-from torchekf.models.frames import PLANAR_POSE, Mount, PlanarFrame, PoseFrame, SE3Frame, pose_frame
 from torchekf.models.imu import IMU
 from torchekf.models.landmark import LandmarkSensor
 from torchekf.models.lidar import (

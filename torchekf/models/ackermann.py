@@ -9,9 +9,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchekf.frames import PLANAR_POSE
 from torchekf.models.base import MotionModel
 from torchekf.models.diffdrive import planar_step, planar_step_jacobian
-from torchekf.models.frames import PLANAR_POSE
 from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["Ackermann"]

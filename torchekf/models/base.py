@@ -29,22 +29,19 @@ Everything the rest of the library asks of a model is declared here:
 
 from __future__ import annotations
 
-import functools
-import inspect
-from collections.abc import Callable, Mapping
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 from torch.func import jacfwd, vmap
 
+from torchekf.arguments import RecordedArguments, plain_data
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.parameters import Calibration
 
 __all__ = [
     "Model",
-    "constructor_arguments",
     "MotionModel",
     "ObservationModel",
     "FunctionMotionModel",
@@ -93,30 +90,7 @@ def _flatten_batch(t: Tensor, event_dims: int) -> tuple[Tensor, torch.Size]:
     return t.reshape((-1,) + tuple(t.shape[t.ndim - event_dims :])), batch
 
 
-def plain_data(value: Any, where: str) -> Any:
-    """``value`` as YAML-ready plain data (tensors → nested lists, spaces and modules →
-    their ``spec()``), or a TypeError naming ``where``."""
-    if isinstance(value, Tensor):
-        return value.detach().cpu().tolist()
-    if isinstance(value, Manifold):
-        return value.spec()
-    if isinstance(value, nn.Module) and callable(getattr(value, "spec", None)):
-        return value.spec()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, (list, tuple)):
-        return [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, Mapping):
-        return {str(k): plain_data(v, f"{where}.{k}") for k, v in value.items()}
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    raise TypeError(
-        f"{where} is a {type(value).__name__}, not plain data (numbers, strings, lists, "
-        "tensors, spaces or modules with spec()); the model cannot be exported"
-    )
-
-
-class Model(nn.Module):
+class Model(RecordedArguments, nn.Module):
     """Common base of motion and observation models (module docstring: the contract).
 
     Subclasses are registered by class name when they live in ``torchekf`` and are
@@ -127,9 +101,6 @@ class Model(nn.Module):
 
     def __init_subclass__(cls, register: bool = True, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        init = cls.__dict__.get("__init__")
-        if init is not None:
-            cls.__init__ = _recording_init(init)
         if register and cls.__module__.startswith("torchekf.") and not cls.__name__.startswith("_"):
             cls.registry[cls.__name__] = cls
 
@@ -166,9 +137,7 @@ class Model(nn.Module):
             if cls.registry.get(cls.__name__) is cls
             else (f"{cls.__module__}.{cls.__qualname__}")
         )
-        args = getattr(self, "_spec_args", None)
-        if args is None:
-            raise TypeError(f"{cls.__name__} was built without recording its arguments")
+        args = self.init_args
         out: dict[str, Any] = {"class": name}
         for key, value in args.items():
             child = self._modules.get(key)
@@ -178,50 +147,6 @@ class Model(nn.Module):
             out[key] = plain_data(source, f"{cls.__name__}.{key}")
         out.update(self.spec_overrides())
         return out
-
-
-def constructor_arguments(cls: type) -> set[str] | None:
-    """The keyword arguments ``cls(...)`` accepts, following ``**kwargs`` that a
-    constructor passes on to its base class; None when they end in an open ``**kwargs``."""
-    names: set[str] = set()
-    for klass in cls.__mro__:
-        init = klass.__dict__.get("__init__")
-        if init is None:
-            continue
-        params = list(inspect.signature(init).parameters.values())[1:]
-        names |= {p.name for p in params if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
-        if not any(p.kind is p.VAR_KEYWORD for p in params):
-            return names
-        if klass in (Model, nn.Module):
-            return None
-    return None
-
-
-def _recording_init(init: Callable) -> Callable:
-    """Wrap ``__init__`` so that the model records its bound constructor arguments.
-
-    The outermost ``__init__`` (the class actually built) finishes last, so its
-    arguments are the ones kept.
-    """
-    signature = inspect.signature(init)
-
-    @functools.wraps(init)
-    def wrapped(self, *args: Any, **kwargs: Any) -> None:
-        init(self, *args, **kwargs)
-        bound = signature.bind(self, *args, **kwargs)
-        bound.apply_defaults()
-        recorded = {}
-        for i, (key, value) in enumerate(bound.arguments.items()):
-            if i == 0:
-                continue
-            kind = signature.parameters[key].kind
-            if kind is inspect.Parameter.VAR_KEYWORD:
-                recorded.update(value)
-            elif kind is not inspect.Parameter.VAR_POSITIONAL:
-                recorded[key] = value
-        object.__setattr__(self, "_spec_args", recorded)
-
-    return wrapped
 
 
 class MotionModel(Model, register=False):

@@ -28,8 +28,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchekf.frames import PLANAR_POSE, Mount, stack_matrix
 from torchekf.manifolds import Manifold, VectorSpace
-from torchekf.models.frames import PLANAR_POSE, Mount, stack_matrix
 from torchekf.models.landmark import LandmarkSensor
 from torchekf.parameters import Affine, Calibration, register_value
 

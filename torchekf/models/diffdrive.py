@@ -18,8 +18,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchekf.frames import PLANAR_POSE
 from torchekf.models.base import MotionModel
-from torchekf.models.frames import PLANAR_POSE
 from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["DifferentialDrive", "planar_step", "planar_step_jacobian", "sinc"]

@@ -48,9 +48,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchekf.frames import small_matmul, stack_matrix
 from torchekf.manifolds import VectorSpace
 from torchekf.models.camera import CameraSensor, PinholeIntrinsics, safe_depth
-from torchekf.models.frames import small_matmul, stack_matrix
 from torchekf.parameters import Calibration, finite_vector, register_value
 
 __all__ = [

@@ -21,9 +21,9 @@ import math
 import torch
 from torch import Tensor
 
+from torchekf.frames import PLANAR_POSE
 from torchekf.models.base import MotionModel
 from torchekf.models.diffdrive import planar_step, planar_step_jacobian
-from torchekf.models.frames import PLANAR_POSE
 from torchekf.parameters import Calibration, Positive, positive_float, register_value
 
 __all__ = ["EncoderDifferentialDrive"]

@@ -38,11 +38,11 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from torchekf.frames import Mount, rotation_matrix
 from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, gather_blocks
-from torchekf.models.frames import Mount, rotation_matrix
 from torchekf.parameters import Calibration, labels_for, vector3
 
 __all__ = ["IMU", "imu_state_space"]

@@ -38,9 +38,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchekf.frames import Mount, PoseFrame, pose_frame, small_matmul
 from torchekf.manifolds import Manifold
 from torchekf.models.base import ObservationModel, check_landmarks
-from torchekf.models.frames import Mount, PoseFrame, pose_frame, small_matmul
 from torchekf.parameters import Calibration
 
 __all__ = ["LandmarkSensor", "check_range_limits"]
@@ -64,8 +64,8 @@ class LandmarkSensor(ObservationModel, register=False):
     docstring).
 
     Attributes:
-        frame: the :class:`~torchekf.models.frames.PoseFrame` of ``state_space``.
-        mount: the sensor's :class:`~torchekf.models.frames.Mount`.
+        frame: the :class:`~torchekf.frames.PoseFrame` of ``state_space``.
+        mount: the sensor's :class:`~torchekf.frames.Mount`.
         landmark_dim: coordinates per landmark (2 for planar sensors, else 3).
         landmarks: the map ``(K, landmark_dim)``, or None (landmarks come from the caller).
         min_range, max_range: the sensor returns points at ranges in [min, max]
@@ -314,6 +314,6 @@ class LandmarkSensor(ObservationModel, register=False):
 
     def spec_overrides(self) -> dict[str, Any]:
         out = super().spec_overrides()
-        if "extrinsic" in self._spec_args:
+        if "extrinsic" in self.init_args:
             out["extrinsic"] = self.extrinsic.detach().cpu().tolist()
         return out

@@ -29,9 +29,9 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from torchekf.frames import PLANAR_POSE, Mount, stack_matrix
 from torchekf.manifolds import Manifold, VectorSpace, wrap_angle
 from torchekf.models.distortion import spherical_direction, spherical_projection
-from torchekf.models.frames import PLANAR_POSE, Mount, stack_matrix
 from torchekf.models.landmark import LandmarkSensor
 from torchekf.parameters import Calibration
 

@@ -2,7 +2,7 @@
 
 * :class:`PositionSensor` (GPS / absolute position, K = 1): the antenna sits at the
   lever arm ℓ in the body frame, z = p + R ℓ — the pose frame's ``to_world`` of ℓ
-  (:mod:`torchekf.models.frames`), so on a 3-D pose H = [R, −R ℓ^] w.r.t. ξ = (v, ω).
+  (:mod:`torchekf.frames`), so on a 3-D pose H = [R, −R ℓ^] w.r.t. ξ = (v, ω).
 * :class:`LandmarkPositionSensor` (e.g. an RGB-D camera or a 3-D lidar that identifies
   K landmarks): z_k = p_s = R_sᵀ(Rᵀ(m_k − p) − t_s), the landmark in the sensor frame;
   the projection is the identity (J = I) and so is its inverse.
@@ -15,9 +15,9 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from torchekf.frames import Mount, pose_frame
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.models.base import ObservationModel, gather_blocks
-from torchekf.models.frames import Mount, pose_frame
 from torchekf.models.landmark import LandmarkSensor
 from torchekf.parameters import Calibration, labels_for, vector3
 

@@ -19,8 +19,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from torchekf.frames import Mount
 from torchekf.manifolds import Manifold, VectorSpace
-from torchekf.models.frames import Mount
 from torchekf.models.lidar import PlanarRangeBearing
 from torchekf.parameters import Calibration, finite_vector
 

@@ -111,13 +111,6 @@ class QuaternionKinematics(MotionModel):
         return (dt * so3.right_jacobian(dt * control)).expand(*_batch(state, control), 3, 3)
 
 
-def _pose_step(state: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
-    """``(T exp(ξ^) as (*B, 12), exp(ξ^) (*B', 4, 4))``."""
-    inc = se3.exp(xi)
-    top = SE3Space.to_matrix(state)[..., :3, :] @ inc
-    return top.reshape(*top.shape[:-2], 12), inc
-
-
 class PoseKinematics(MotionModel):
     """Pose driven by a body twist: T⁺ = T exp(τ ζ^), ζ = (v, ω).
 
@@ -130,6 +123,8 @@ class PoseKinematics(MotionModel):
     whose norm equals the world position error where the rotation error is 0.
     """
 
+    _control_what = "a body twist (v, ω)"
+
     def __init__(self) -> None:
         super().__init__()
         self.state_space = SE3Space()
@@ -137,27 +132,34 @@ class PoseKinematics(MotionModel):
         self.tangent_names = POSE_TANGENT_NAMES
         self.position_indices = (0, 1, 2)
 
-    def _xi(self, control: Tensor, dt: float) -> Tensor:
-        _check_control(control, 6, "a body twist (v, ω)")
-        return dt * control
+    def _scale(self, dt: float | None) -> float:
+        """ξ = scale · u: τ for a twist (a rate)."""
+        return dt
 
-    def forward(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
+    def forward(self, state: Tensor, control: Tensor, dt: float | None = None) -> Tensor:
         """T⁺. Args: state ``(*B, 12)``, control ``(*B, 6)``, dt τ. Returns ``(*B, 12)``."""
-        return _pose_step(state, self._xi(control, dt))[0]
+        return self.jacobian(state, control, dt)[0]
 
-    def jacobian(self, state: Tensor, control: Tensor, dt: float) -> tuple[Tensor, Tensor]:
-        """``(T⁺ (*B, 12), F = Ad(exp(−τ ζ^)) (*B, 6, 6))``."""
-        nxt, inc = _pose_step(state, self._xi(control, dt))
-        jac = se3.adjoint(se3.inverse(inc))
-        return nxt, jac.expand(*_batch(state, control), 6, 6)
+    def jacobian(
+        self, state: Tensor, control: Tensor, dt: float | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``(T⁺ (*B, 12), F = Ad(exp(−ξ^)) (*B, 6, 6))``, ξ = τ ζ (or the odometry ξ)."""
+        _check_control(control, 6, self._control_what)
+        inc = se3.exp(self._scale(dt) * control)
+        top = SE3Space.to_matrix(state)[..., :3, :] @ inc
+        jac = se3.adjoint(se3.inverse(inc)).expand(*_batch(state, control), 6, 6)
+        return top.reshape(*top.shape[:-2], 12), jac
 
-    def control_jacobian(self, state: Tensor, control: Tensor, dt: float) -> Tensor:
-        """G = ∂T⁺/∂ζ in the tangent at T⁺: ``τ J_r(τ ζ)``, shape ``(*B, 6, 6)``."""
-        xi = self._xi(control, dt)
-        return (dt * se3.right_jacobian(xi)).expand(*_batch(state, control), 6, 6)
+    def control_jacobian(self, state: Tensor, control: Tensor, dt: float | None = None) -> Tensor:
+        """G = ∂T⁺/∂u in the tangent at T⁺: ``s J_r(s u)`` (s = τ, or 1 for odometry),
+        shape ``(*B, 6, 6)``."""
+        _check_control(control, 6, self._control_what)
+        scale = self._scale(dt)
+        jac = scale * se3.right_jacobian(scale * control)
+        return jac.expand(*_batch(state, control), 6, 6)
 
 
-class SE3Odometry(MotionModel):
+class SE3Odometry(PoseKinematics):
     """Odometry motion model x_{t+1} = x_t · u_t = T_t · ₜT_{t+1}.
 
     State: T ∈ SE(3) as :class:`~torchekf.lie_spaces.SE3Space`. The control is the
@@ -167,12 +169,10 @@ class SE3Odometry(MotionModel):
     ``dt`` is ignored (u is a displacement, not a rate). ``F = Ad(u⁻¹)``, ``G = J_r(ξ)``.
     """
 
-    def __init__(self) -> None:
-        super().__init__()
-        self.state_space = SE3Space()
-        self.control_dim = 6
-        self.tangent_names = POSE_TANGENT_NAMES
-        self.position_indices = (0, 1, 2)
+    _control_what = "the twist log(ₜT_{t+1}) = (v, ω)"
+
+    def _scale(self, dt: float | None) -> float:
+        return 1.0
 
     @staticmethod
     def control_from_poses(pose: Tensor, next_pose: Tensor) -> Tensor:
@@ -181,21 +181,3 @@ class SE3Odometry(MotionModel):
         Exact inverse of :meth:`forward` while the relative rotation is below π.
         """
         return SE3Space().local(pose, next_pose)
-
-    def forward(self, state: Tensor, control: Tensor, dt: float | None = None) -> Tensor:
-        """T⁺. Args: state ``(*B, 12)``, control ξ ``(*B, 6)``. Returns ``(*B, 12)``."""
-        _check_control(control, 6, "the twist log(ₜT_{t+1}) = (v, ω)")
-        return _pose_step(state, control)[0]
-
-    def jacobian(
-        self, state: Tensor, control: Tensor, dt: float | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """``(T⁺ (*B, 12), F = Ad(u⁻¹) (*B, 6, 6))``."""
-        _check_control(control, 6, "the twist log(ₜT_{t+1}) = (v, ω)")
-        nxt, inc = _pose_step(state, control)
-        return nxt, se3.adjoint(se3.inverse(inc)).expand(*_batch(state, control), 6, 6)
-
-    def control_jacobian(self, state: Tensor, control: Tensor, dt: float | None = None) -> Tensor:
-        """G = ∂T⁺/∂ξ in the tangent at T⁺: ``J_r(ξ)``, shape ``(*B, 6, 6)``."""
-        _check_control(control, 6, "the twist log(ₜT_{t+1}) = (v, ω)")
-        return se3.right_jacobian(control).expand(*_batch(state, control), 6, 6)
