@@ -59,6 +59,8 @@ __all__ = [
     "predict",
     "update",
     "ExtendedKalmanFilter",
+    "check_dt",
+    "cholesky_with_jitter",
     "symmetrize",
 ]
 
@@ -68,9 +70,10 @@ def symmetrize(mat: Tensor) -> Tensor:
     return 0.5 * (mat + mat.mT)
 
 
-def _cholesky(mat: Tensor, name: str) -> Tensor:
-    """Cholesky factor; on failure retry with a jitter of 1e-12·trace/d (float64) or
-    1e-6·trace/d (lower precision), which only matters once P has lost definiteness."""
+def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:
+    """Cholesky factor of ``mat`` ``(*B, d, d)``; on failure retry with a jitter of
+    1e-12·trace/d (float64) or 1e-6·trace/d (lower precision), which only matters once
+    P has lost definiteness; ``name`` is the matrix in the error if that fails too."""
     chol, info = torch.linalg.cholesky_ex(mat)
     if bool((info != 0).any()):
         eps = 1e-12 if mat.dtype == torch.float64 else 1e-6
@@ -232,7 +235,7 @@ def _information_form(
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
     """
     batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
-    chol_p = _cholesky(cov, "the predicted covariance P")
+    chol_p = cholesky_with_jitter(cov, "the predicted covariance P")
     # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
     eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
     inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
@@ -241,7 +244,7 @@ def _information_form(
     g = white_h.reshape(batch, -1, d) @ chol_p
     eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
     info = symmetrize(eye + g.mT @ g)
-    chol_a = _cholesky(info, "I + GᵀG")
+    chol_a = cholesky_with_jitter(info, "I + GᵀG")
     b = (g.mT @ white_y.reshape(batch, -1, 1))[..., 0]
     c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
     w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
@@ -270,7 +273,7 @@ def _covariance_form(
     eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
     noise = torch.kron(eye_k, noise_chol @ noise_chol.mT)
     ph = cov @ h.mT
-    chol_s = _cholesky(symmetrize(h @ ph + noise), "the innovation covariance S")
+    chol_s = cholesky_with_jitter(symmetrize(h @ ph + noise), "the innovation covariance S")
     white_y = torch.linalg.solve_triangular(chol_s, y, upper=False)
     # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ
     gain_t = torch.cholesky_solve(ph.mT, chol_s)
@@ -352,12 +355,17 @@ def check_dt(dt) -> float:
 class ExtendedKalmanFilter(nn.Module):
     """An EKF over a motion model and named sensors, each with its own noise module.
 
+    Every landmark sensor needs its map here (``landmarks``); with sensors that map their
+    landmarks the filter is :class:`~torchekf.slam.EKFSLAM`.
+
     Args:
         motion: the motion model.
         process_noise: Q, a :class:`~torchekf.noise.Covariance` of the tangent dimension.
         sensors: name → observation model.
         measurement_noise: name → per-block R (same names as ``sensors``).
     """
+
+    maps_landmarks = False
 
     def __init__(
         self,
@@ -386,6 +394,11 @@ class ExtendedKalmanFilter(nn.Module):
                     f"sensor {name!r} reads the state space {model.state_space!r}, but the "
                     f"motion model's state space is {motion.state_space!r}; build the sensor "
                     "with state_space=<the motion model's state_space>"
+                )
+            if getattr(model, "landmarks", 0) is None and not self.maps_landmarks:
+                raise ValueError(
+                    f"sensor {name!r} has no map (landmarks=None): use torchekf.slam.EKFSLAM "
+                    "to map its landmarks, or give the sensor its landmarks"
                 )
             if measurement_noise[name].dim != model.measurement_dim:
                 raise ValueError(

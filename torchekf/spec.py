@@ -13,6 +13,10 @@ A filter spec is a mapping::
                 landmarks: {random: {num: 60, low: [..], high: [..], seed: 1}}}
         noise: {std: [1.5, 1.5, 0.05]}
 
+A filter with a sensor that maps its landmarks (a landmark sensor with ``landmarks: null``
+and ``num_landmarks``) is an :class:`~torchekf.slam.EKFSLAM`; its options go under
+``slam: {first_estimate_jacobians, checkpoint_every}``.
+
 ``class`` is a built-in name (see :data:`MOTION_MODELS`, :data:`OBSERVATION_MODELS`) or
 a dotted import path ``package.module.ClassName`` of a user model, in which case the
 other keys are its constructor's keyword arguments. Unknown keys are errors. A motion
@@ -36,6 +40,7 @@ from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_ur
 from torchekf.filter import ExtendedKalmanFilter, check_dt
 from torchekf.models import MotionModel, ObservationModel
 from torchekf.noise import covariance_from_spec
+from torchekf.slam import EKFSLAM, is_mapping_sensor
 
 __all__ = [
     "MOTION_MODELS",
@@ -186,6 +191,7 @@ def build_filter(
 def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilter:
     allowed = {
         "dt",
+        "slam",
         "motion",
         "process_noise",
         "sensors",
@@ -220,7 +226,20 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         )
         sensors[name] = model
         noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")
-    return ExtendedKalmanFilter(motion, process_noise, sensors, noises)
+    options = spec.get("slam")
+    if not any(is_mapping_sensor(model) for model in sensors.values()):
+        if options is not None:
+            raise ConfigError(
+                "filter.slam is given but no sensor maps landmarks (a landmark sensor with "
+                "landmarks: null and num_landmarks)"
+            )
+        return ExtendedKalmanFilter(motion, process_noise, sensors, noises)
+    options = {} if options is None else options
+    check_keys(options, "filter.slam", {"first_estimate_jacobians", "checkpoint_every"})
+    try:
+        return EKFSLAM(motion, process_noise, sensors, noises, **options)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"filter: {err}") from err
 
 
 def _noise_spec(cov) -> dict:
@@ -249,4 +268,9 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
         name: {"model": model.spec(), "noise": _noise_spec(ekf.measurement_noise[name])}
         for name, model in ekf.sensors.items()
     }
+    if isinstance(ekf, EKFSLAM):
+        out["slam"] = {
+            "first_estimate_jacobians": ekf.first_estimate_jacobians,
+            "checkpoint_every": ekf.checkpoint_every,
+        }
     return out

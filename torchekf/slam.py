@@ -1,0 +1,519 @@
+"""EKF-SLAM: the landmarks are part of the state, and each is initialised by the mapping
+function of the sensor that first sees it.
+
+State: the robot x_r (any motion model's space, tangent d_r) and N landmark *slots* of w
+coordinates each (w = 3 for cameras, stereo, 3-D lidars and landmark positions; 2 for
+planar range-bearing), so the mean is (x_r, m_1 … m_N) and the covariance is
+d × d with d = d_r + N·w. Data association is by ID: measurement block k of a mapping
+sensor (a :class:`~torchekf.models.landmark.LandmarkSensor` built without a map) is slot
+k. A slot is *inactive* until its first observation, *active* afterwards; activity
+differs per sequence, shapes stay fixed, and an inactive slot (mean 0, covariance rows
+and columns 0) enters no value, likelihood or gradient. Activity follows from the masks
+alone, so it is decided once, before the time loop.
+
+Per step t (the time convention of :mod:`torchekf.filter`):
+
+1. **Predict.** Landmarks are static: x_r⁺ = f(x_r, u), and with F = ∂f/∂x_r only the
+   robot rows and columns change,
+
+       P_rr ← F P_rr Fᵀ + Q,    P_rm ← F P_rm,    P_mm unchanged        (O(d_r² d)).
+
+2. **Update** with every observed landmark that was already active (one joint update per
+   sensor; sensors that do not see landmarks update the robot the same way with H_m = 0).
+   Block i measures z_i = h(x_r, m_i): its Jacobian has nonzeros only in the robot's
+   and that landmark's columns, H_i = [H_r,i, 0 … H_m,i … 0], so with the rows P_r· and
+   P_{m_i}· of P (never a dense (K·m × d) H):
+
+       (HP)_i = H_r,i P_r· + H_m,i P_{m_i}·            ((K·m) × d in all)
+       S = (HP) Hᵀ + blockdiag(R) = L_S L_Sᵀ,  W = L_S⁻¹ (HP),  ỹ = L_S⁻¹ y
+       δ = Wᵀ ỹ,   P⁺ = P − Wᵀ W,   log p(y) = −½ (‖ỹ‖² + log det S + M log 2π).
+
+   This equals the dense update P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ, K = P Hᵀ S⁻¹
+   (tests compare the two), at O(M d²) instead of O(d³). The robot part of δ is retracted
+   on its manifold; the landmark part is added.
+3. **Initialise** every landmark seen for the first time, from the updated belief, with
+   the mapping function m = g(x_r, z) (its Jacobians G_x, G_z):
+
+       m_new = g(x_r, z),   P_{new,new} = G_x P_rr G_xᵀ + G_z R G_zᵀ,   P_{new,·} = G_x P_r·
+
+   (the cross-covariances with the robot and every active landmark; two landmarks first
+   seen at the same step are correlated through G_x P_rr G_xᵀ). The initialising
+   measurement is consumed by g: it contributes no innovation and no likelihood term.
+   Gradients reach R and the calibration (e.g. K⁻¹ in a camera's g) through it.
+
+With ``first_estimate_jacobians`` the Jacobians of a landmark's measurements are
+evaluated at its first estimate m̂_first (the prediction still uses the current
+estimate), the landmark half of the first-estimates EKF that curbs EKF-SLAM's
+over-confidence. ``checkpoint_every`` runs the unroll with a checkpointed backward pass
+(:func:`torchekf.unroll.scan`), since the (B, d, d) covariance of every step would
+otherwise be kept for the gradient.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchekf.filter import (
+    ExtendedKalmanFilter,
+    FilterResult,
+    _check_shape,
+    check_dt,
+    cholesky_with_jitter,
+    symmetrize,
+)
+from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
+from torchekf.models.landmark import LandmarkSensor
+from torchekf.noise import Covariance
+from torchekf.unroll import scan
+
+__all__ = ["EKFSLAM", "SlamResult", "is_mapping_sensor"]
+
+
+def is_mapping_sensor(model: ObservationModel) -> bool:
+    """A landmark sensor without a map: its landmarks are SLAM state slots."""
+    return isinstance(model, LandmarkSensor) and model.landmarks is None
+
+
+@dataclass
+class SlamResult(FilterResult):
+    """Outputs of :meth:`EKFSLAM.forward` over ``(B, T)``: the robot's as in
+    :class:`~torchekf.filter.FilterResult` (``mean`` ``(B, T, n_r)``, ``cov``
+    ``(B, T, d_r, d_r)``), and
+
+    Attributes:
+        landmarks: landmark means ``(B, T, N, w)`` (0 where inactive).
+        landmark_cov: their covariances, the diagonal blocks ``(B, T, N, w, w)``.
+        landmark_active: ``(B, T, N)`` bool, true once a slot is initialised.
+        final_cov: the joint covariance after the last step ``(B, d, d)``, d = d_r + N w
+            (robot first, then the slots in order).
+    """
+
+    landmarks: Tensor | None = None
+    landmark_cov: Tensor | None = None
+    landmark_active: Tensor | None = None
+    final_cov: Tensor | None = None
+
+
+def _order(present: Tensor, kept: int) -> Tensor:
+    """The ``kept`` block indices per sample, present ones first ``(B, kept)``."""
+    order = torch.argsort(present.to(torch.int8), dim=-1, descending=True, stable=True)
+    return order[:, :kept]
+
+
+def _slot_rows(slots: Tensor, offset: int, width: int) -> Tensor:
+    """Covariance rows of slots: offset + slot·w + (0..w−1), ``(B, K·w)``."""
+    lanes = torch.arange(width, device=slots.device)
+    return (offset + slots[..., None] * width + lanes).reshape(slots.shape[0], -1)
+
+
+def _structured_update(
+    cov: Tensor,
+    robot_dim: int,
+    jac_robot: Tensor,
+    jac_landmark: Tensor | None,
+    rows: Tensor | None,
+    innov: Tensor,
+    weight: Tensor,
+    noise_chol: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The joint update of step 2 of the module docstring.
+
+    Args:
+        cov: P ``(B, d, d)``.
+        robot_dim: d_r.
+        jac_robot: H_r ``(B, K, m, d_r)``.
+        jac_landmark: H_m ``(B, K, m, w)``, or None for a sensor that sees no landmark.
+        rows: the measured slots' covariance rows ``(B, K·w)`` (with ``jac_landmark``).
+        innov: y ``(B, K, m)`` (0 where unused).
+        weight: 1 for used blocks, 0 else ``(B, K)``.
+        noise_chol: L_R ``(m, m)``.
+
+    Returns:
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
+    """
+    batch, k, m = innov.shape
+    d = cov.shape[-1]
+    h_r = (jac_robot * weight[..., None, None]).reshape(batch, k * m, robot_dim)
+    hp = h_r @ cov[:, :robot_dim, :]
+    if jac_landmark is not None:
+        width = jac_landmark.shape[-1]
+        h_m = jac_landmark * weight[..., None, None]
+        slot_rows = torch.gather(cov, 1, rows[..., None].expand(-1, -1, d))
+        slot_rows = slot_rows.reshape(batch, k, width, d)
+        hp = hp + torch.einsum("bkmw,bkwd->bkmd", h_m, slot_rows).reshape(batch, k * m, d)
+    s = hp[..., :robot_dim] @ h_r.mT
+    if jac_landmark is not None:
+        cols = torch.gather(hp, 2, rows[:, None, :].expand(-1, k * m, -1))
+        cols = cols.reshape(batch, k * m, k, width)
+        s = s + torch.einsum("bikw,bkmw->bikm", cols, h_m).reshape(batch, k * m, k * m)
+    eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
+    s = symmetrize(s + torch.kron(eye_k, noise_chol @ noise_chol.mT))
+    chol_s = cholesky_with_jitter(s, "the innovation covariance S")
+    white = torch.linalg.solve_triangular(chol_s, hp, upper=False)
+    white_y = torch.linalg.solve_triangular(chol_s, innov.reshape(batch, k * m, 1), upper=False)
+    delta = (white.mT @ white_y)[..., 0]
+    new_cov = symmetrize(cov - white.mT @ white)
+    nis = white_y.pow(2).sum((-1, -2))
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    logdet = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return delta, new_cov, nis, logdet - (k - weight.sum(-1)) * logdet_r
+
+
+def _initialise(
+    landmarks: Tensor,
+    first: Tensor,
+    cov: Tensor,
+    robot_dim: int,
+    slots: Tensor,
+    new: Tensor,
+    points: Tensor,
+    jac_robot: Tensor,
+    jac_measurement: Tensor,
+    noise_chol: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Step 3 of the module docstring for the K'' slots ``slots`` (``new`` marks the
+    entries that are initialised; the others are padding and keep their values).
+
+    Args:
+        landmarks, first: current and first-estimate landmark means ``(B, N, w)``.
+        cov: P ``(B, d, d)``.
+        robot_dim: d_r.
+        slots: ``(B, K'')`` slot indices (distinct per sample).
+        new: ``(B, K'')`` bool.
+        points: g(x_r, z) ``(B, K'', w)``.
+        jac_robot: G_x ``(B, K'', w, d_r)``.
+        jac_measurement: G_z ``(B, K'', w, m)``.
+        noise_chol: L_R ``(m, m)``.
+
+    Returns:
+        ``(landmarks, first, P)`` with the new slots set.
+    """
+    batch, count, width = points.shape
+    d = cov.shape[-1]
+    mask = new[..., None]
+    index = slots[..., None].expand(-1, -1, width)
+    landmarks = landmarks.scatter(1, index, torch.where(mask, points, landmarks.gather(1, index)))
+    first = first.scatter(1, index, torch.where(mask, points, first.gather(1, index)))
+    rows = _slot_rows(slots, robot_dim, width)
+    cross = torch.einsum("bkwr,brd->bkwd", jac_robot, cov[:, :robot_dim, :])
+    p_rr = cov[:, :robot_dim, :robot_dim]
+    block = torch.einsum("bkwr,brs,bjvs->bkwjv", jac_robot, p_rr, jac_robot)
+    noise = jac_measurement @ (noise_chol @ noise_chol.mT) @ jac_measurement.mT
+    eye = torch.eye(count, dtype=cov.dtype, device=cov.device)
+    block = block + eye[None, :, None, :, None] * noise[:, :, :, None, :]
+    old = torch.gather(cov, 1, rows[..., None].expand(-1, -1, d)).reshape(batch, count, width, d)
+    new_rows = torch.where(mask[..., None], cross, old).reshape(batch, count * width, d)
+    # Among the new slots themselves: the joint block where both are new.
+    both = (new[:, :, None, None, None] & new[:, None, None, :, None]).expand_as(block)
+    within = torch.gather(new_rows, 2, rows[:, None, :].expand(-1, count * width, -1))
+    within = torch.where(
+        both.reshape(batch, count * width, count * width),
+        block.reshape(batch, count * width, count * width),
+        within,
+    )
+    new_rows = new_rows.scatter(2, rows[:, None, :].expand(-1, count * width, -1), within)
+    cov = cov.scatter(1, rows[..., None].expand(-1, -1, d), new_rows)
+    cov = cov.scatter(2, rows[:, None, :].expand(-1, d, -1), new_rows.mT)
+    return landmarks, first, cov
+
+
+class EKFSLAM(ExtendedKalmanFilter):
+    """EKF-SLAM over a motion model, mapping sensors and other sensors (module docstring).
+
+    Every mapping sensor (a landmark sensor built with ``landmarks=None``) shares the N
+    slots: they must agree on N and w, and have a mapping function. The other sensors
+    (a GPS, an IMU, a landmark sensor with a known map) update the robot (and, through
+    the cross-covariances, the landmarks).
+
+    Args:
+        motion, process_noise, sensors, measurement_noise: as
+            :class:`~torchekf.filter.ExtendedKalmanFilter`.
+        first_estimate_jacobians: evaluate landmark measurement Jacobians at each
+            landmark's first estimate.
+        checkpoint_every: chunk length of a checkpointed backward pass (None: plain).
+    """
+
+    maps_landmarks = True
+
+    def __init__(
+        self,
+        motion: MotionModel,
+        process_noise: Covariance,
+        sensors: Mapping[str, ObservationModel],
+        measurement_noise: Mapping[str, Covariance],
+        *,
+        first_estimate_jacobians: bool = False,
+        checkpoint_every: int | None = None,
+    ) -> None:
+        super().__init__(motion, process_noise, sensors, measurement_noise)
+        mapping = [name for name, model in sensors.items() if is_mapping_sensor(model)]
+        if not mapping:
+            raise ValueError(
+                "EKFSLAM needs a mapping sensor: a landmark sensor built with landmarks=None "
+                "(and num_landmarks); every sensor given has a map"
+            )
+        shapes = {(sensors[n].num_landmarks, sensors[n].landmark_dim) for n in mapping}
+        if len(shapes) != 1:
+            raise ValueError(
+                f"mapping sensors {mapping} must share the slots: same num_landmarks and "
+                f"landmark_dim, got {sorted(shapes)}"
+            )
+        for name in mapping:
+            if not sensors[name].has_inverse:
+                raise ValueError(
+                    f"mapping sensor {name!r} ({type(sensors[name]).__name__}) has no mapping "
+                    "function (inverse) to initialise landmarks with"
+                )
+        if checkpoint_every is not None and int(checkpoint_every) < 1:
+            raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
+        self.mapping_sensors = tuple(mapping)
+        ((self.num_slots, self.landmark_dim),) = shapes
+        self.first_estimate_jacobians = bool(first_estimate_jacobians)
+        self.checkpoint_every = None if checkpoint_every is None else int(checkpoint_every)
+
+    @property
+    def joint_dim(self) -> int:
+        """d = d_r + N w, the size of the joint covariance."""
+        return self.tangent_dim + self.num_slots * self.landmark_dim
+
+    def _initial_map(
+        self,
+        batch: int,
+        like: Tensor,
+        initial_landmarks: Tensor | None,
+        initial_landmark_cov: Tensor | None,
+        initial_active: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Landmark means ``(B, N, w)``, their covariance ``(B, N w, N w)`` and activity
+        ``(B, N)`` at step −1 (all inactive unless given)."""
+        n, w = self.num_slots, self.landmark_dim
+        if initial_active is None:
+            if initial_landmarks is not None or initial_landmark_cov is not None:
+                raise ValueError("initial_landmarks / initial_landmark_cov need initial_active")
+            zeros = like.new_zeros(batch, n, w)
+            active = torch.zeros(batch, n, dtype=torch.bool, device=like.device)
+            return zeros, like.new_zeros(batch, n * w, n * w), active
+        _check_shape("initial_active", initial_active, (batch, n), "B, N")
+        if initial_active.dtype != torch.bool:
+            raise TypeError("initial_active must be a bool tensor (B, N)")
+        if initial_landmarks is None:
+            raise ValueError("initial_active needs initial_landmarks (B, N, w)")
+        _check_shape("initial_landmarks", initial_landmarks, (batch, n, w), "B, N, w")
+        cov = like.new_zeros(batch, n * w, n * w)
+        if initial_landmark_cov is not None:
+            _check_shape(
+                "initial_landmark_cov", initial_landmark_cov, (batch, n * w, n * w), "B, N w, N w"
+            )
+            cov = initial_landmark_cov
+        keep = initial_active[..., None].expand(-1, -1, w).reshape(batch, n * w)
+        cov = cov * (keep[:, :, None] & keep[:, None, :])
+        landmarks = initial_landmarks * initial_active[..., None]
+        return landmarks, cov, initial_active
+
+    def forward(
+        self,
+        controls: Tensor,
+        measurements: Mapping[str, Tensor],
+        initial_mean: Tensor,
+        initial_cov: Tensor,
+        dt: float,
+        masks: Mapping[str, Tensor] | None = None,
+        *,
+        return_innovations: bool = False,
+        update_form: str = "auto",
+        initial_landmarks: Tensor | None = None,
+        initial_landmark_cov: Tensor | None = None,
+        initial_active: Tensor | None = None,
+    ) -> SlamResult:
+        """Run EKF-SLAM over a batch of sequences.
+
+        Args:
+            controls, measurements, initial_mean, initial_cov, dt, masks: as
+                :meth:`ExtendedKalmanFilter.forward` (the initial belief is the robot's:
+                ``(B, n_r)``, ``(B, d_r, d_r)``); a mapping sensor's block k is slot k.
+            return_innovations, update_form: accepted for the same call signature; the
+                SLAM update is always the structured covariance form and keeps no
+                per-step innovations.
+            initial_landmarks: ``(B, N, w)`` landmarks known at step −1 (with
+                ``initial_active``); their cross-covariance with the robot is 0.
+            initial_landmark_cov: ``(B, N w, N w)`` their covariance (default 0: exact).
+            initial_active: ``(B, N)`` bool, the slots active at step −1.
+
+        Returns:
+            :class:`SlamResult`.
+        """
+        dt = check_dt(dt)
+        self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
+        masks = dict(masks or {})
+        batch, steps = controls.shape[:2]
+        d_r, w = self.tangent_dim, self.landmark_dim
+        present = {}
+        for name, z in measurements.items():
+            seen = torch.isfinite(z).all(-1)
+            present[name] = seen & masks[name] if name in masks else seen
+        landmarks, map_cov, active0 = self._initial_map(
+            batch, initial_mean, initial_landmarks, initial_landmark_cov, initial_active
+        )
+        schedule = self._schedule(present, active0, steps)
+        cov = torch.cat(
+            (
+                torch.cat((initial_cov, initial_cov.new_zeros(batch, d_r, map_cov.shape[-1])), -1),
+                torch.cat((map_cov.new_zeros(batch, map_cov.shape[-1], d_r), map_cov), -1),
+            ),
+            1,
+        )
+        process_cov = self.process_noise.matrix()
+        chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
+        order = [name for name in self.sensors if name in measurements]
+
+        def step(
+            t: int, carry: tuple[Tensor, ...]
+        ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+            mean, lms, first, p = carry
+            mean, p = self._predict(mean, p, process_cov, controls[:, t], dt)
+            ll = controls.new_zeros(batch)
+            nis = controls.new_zeros(batch)
+            count = controls.new_zeros(batch)
+            for name in order:
+                z = measurements[name][:, t]
+                used = schedule["used"][name][:, t]
+                kept = schedule["kept"][name][t]
+                if kept:
+                    mean, lms, p, terms = self._update(
+                        name, mean, lms, first, p, z, used, kept, chols[name]
+                    )
+                    ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
+                if name in self.mapping_sensors and schedule["new_kept"][name][t]:
+                    new = schedule["new"][name][:, t]
+                    index = _order(new, schedule["new_kept"][name][t])
+                    new = torch.gather(new, 1, index)
+                    # Padding blocks (missing: NaN) are lifted from 0 and discarded, so that
+                    # no NaN reaches a gradient through torch.where's other branch.
+                    z_new = torch.where(new[..., None], gather_blocks(z, index), 0.0)
+                    points, g_x, g_z = self.sensors[name].lift(mean, z_new)
+                    lms, first, p = _initialise(
+                        lms, first, p, d_r, index, new, points, g_x, g_z, chols[name]
+                    )
+            out = (mean, p[:, :d_r, :d_r], lms, _diagonal_blocks(p, d_r, w), ll, nis, count)
+            return (mean, lms, first, p), out
+
+        carry = (initial_mean, landmarks, landmarks, cov)
+        carry, outs = scan(step, carry, steps, self.checkpoint_every)
+        mean, robot_cov, lms, lm_cov, ll, nis, count = outs
+        return SlamResult(
+            mean=mean,
+            cov=robot_cov,
+            log_likelihood=ll,
+            nis=nis,
+            count=count,
+            masks={name: schedule["used"][name] for name in order},
+            landmarks=lms,
+            landmark_cov=lm_cov,
+            landmark_active=schedule["active"],
+            final_cov=carry[3],
+        )
+
+    def _schedule(self, present: dict[str, Tensor], active0: Tensor, steps: int) -> dict:
+        """Decide from the masks, once, which blocks update and which slots initialise.
+
+        A slot becomes active at its first observation by any mapping sensor (the first
+        one in the filter's order initialises it); a mapping sensor's block updates from
+        the step after that. Sizes per step (the most blocks any sample uses) are read to
+        the host here, so the time loop has fixed shapes and no host synchronisation.
+        """
+        batch, n = active0.shape
+        never = steps + 1
+        first_seen = torch.where(active0, -1, never).to(torch.long)
+        time = torch.arange(steps, device=active0.device)[None, :, None]
+        new, claimed = {}, torch.zeros(batch, steps, n, dtype=torch.bool, device=active0.device)
+        for name in self.mapping_sensors:
+            if name not in present:
+                continue
+            seen = present[name]
+            when = torch.where(seen.any(1), seen.to(torch.int8).argmax(1), never)
+            first_seen = torch.minimum(first_seen, when)
+        for name in self.mapping_sensors:
+            if name in present:
+                new[name] = present[name] & (time == first_seen[:, None, :]) & ~claimed
+                claimed = claimed | new[name]
+        used = {}
+        for name, seen in present.items():
+            used[name] = seen & (time > first_seen[:, None, :]) if name in new else seen
+        kept = {name: u.sum(-1).amax(0).tolist() for name, u in used.items()}
+        new_kept = {name: u.sum(-1).amax(0).tolist() for name, u in new.items()}
+        return {
+            "used": used,
+            "kept": kept,
+            "new": new,
+            "new_kept": new_kept,
+            "active": first_seen[:, None, :] <= time,
+        }
+
+    def _predict(
+        self, mean: Tensor, cov: Tensor, process_cov: Tensor, control: Tensor, dt: float
+    ) -> tuple[Tensor, Tensor]:
+        """Step 1: the robot moves, the landmarks stay (module docstring)."""
+        d_r = self.tangent_dim
+        nxt, jac = self.motion.jacobian(mean, control, dt)
+        nxt = self.motion.state_space.normalize(nxt)
+        p_rr = symmetrize(jac @ cov[:, :d_r, :d_r] @ jac.mT + process_cov)
+        p_rm = jac @ cov[:, :d_r, d_r:]
+        top = torch.cat((p_rr, p_rm), -1)
+        bottom = torch.cat((p_rm.mT, cov[:, d_r:, d_r:]), -1)
+        return nxt, torch.cat((top, bottom), 1)
+
+    def _update(
+        self,
+        name: str,
+        mean: Tensor,
+        landmarks: Tensor,
+        first: Tensor,
+        cov: Tensor,
+        measurement: Tensor,
+        used: Tensor,
+        kept: int,
+        noise_chol: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
+        """Step 2 for one sensor: its ``kept`` most-used blocks of this step.
+
+        Returns:
+            ``(mean, landmarks, P, (log p(y), NIS, count))``.
+        """
+        model = self.sensors[name]
+        d_r, w = self.tangent_dim, self.landmark_dim
+        index = _order(used, kept)
+        used = torch.gather(used, 1, index)
+        z = gather_blocks(measurement, index)
+        jac_m, rows = None, None
+        if name in self.mapping_sensors:
+            pred, jac, jac_m, valid = model.measure(mean, gather_blocks(landmarks, index))
+            if self.first_estimate_jacobians:
+                _, jac, jac_m, _ = model.measure(mean, gather_blocks(first, index))
+            rows = _slot_rows(index, d_r, w)
+        else:
+            pred, jac, valid = model.predict(mean, index if model.num_landmarks > 1 else None)
+        use = used & valid
+        weight = use.to(mean.dtype)
+        z = torch.where(use[..., None], z, pred.detach())
+        innov = model.measurement_space.local(pred, z) * weight[..., None]
+        delta, cov, nis, logdet = _structured_update(
+            cov, d_r, jac, jac_m, rows, innov, weight, noise_chol
+        )
+        space = self.motion.state_space
+        mean = space.normalize(space.retract(mean, delta[:, :d_r]))
+        landmarks = landmarks + delta[:, d_r:].reshape(landmarks.shape)
+        count = weight.sum(-1) * innov.shape[-1]
+        ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
+        return mean, landmarks, cov, (ll, nis, count)
+
+
+def _diagonal_blocks(cov: Tensor, robot_dim: int, width: int) -> Tensor:
+    """The landmarks' own covariances, ``(B, N, w, w)``, of P ``(B, d, d)``."""
+    batch, count = cov.shape[0], (cov.shape[-1] - robot_dim) // width
+    blocks = cov[:, robot_dim:, robot_dim:].reshape(batch, count, width, count, width)
+    return torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
