@@ -234,11 +234,14 @@ def dense_slam(kind, sensor, noise, data, b, num, w):
     return torch.stack(means), torch.stack(covs), state[3:].reshape(num, w), cov, torch.stack(lls)
 
 
-@pytest.mark.parametrize("kind, width", [("camera", 3), ("beacons", 2)])
-def test_structured_slam_equals_the_dense_reference(kind, width):
-    num = 12 if kind == "camera" else 10
+@pytest.mark.parametrize(
+    "kind, width, num, batch", [("camera", 3, 12, 3), ("beacons", 2, 10, 3), ("camera", 3, 40, 5)]
+)
+def test_structured_slam_equals_the_dense_reference(kind, width, num, batch):
+    """With 40 landmarks many are first seen together, in numbers that differ across the
+    batch, so initialisations pad with already active slots."""
     known, slam, _ = filters(kind, num)
-    data = data_for(known)
+    data = data_for(known, batch=batch)
     result = run(slam, data)
     first = result.landmark_active.to(torch.int8).argmax(1)
     ever = result.landmark_active.any(1)
@@ -257,6 +260,7 @@ def test_structured_slam_equals_the_dense_reference(kind, width):
         act = result.landmark_active[b, -1]
         torch.testing.assert_close(result.landmarks[b, -1][act], lms[act], rtol=0, atol=1e-9)
         torch.testing.assert_close(result.final_cov[b], joint, rtol=0, atol=1e-9)
+    assert torch.equal(result.final_cov, result.final_cov.mT)
 
 
 def test_all_slots_known_exactly_is_the_known_map_filter():
@@ -404,3 +408,38 @@ def test_robot_sensors_update_the_map_through_the_cross_covariance():
     assert torch.isfinite(with_gps.final_cov).all()
     eig = torch.linalg.eigvalsh(with_gps.final_cov)
     assert (eig > -1e-10).all()
+
+
+def test_initialisations_padded_with_active_slots_match_the_dense_reference():
+    """At one step sequence 0 initialises two landmarks and sequence 1 one, while both
+    already have active ones: the second entry of sequence 1 pads with an active slot."""
+    known, slam, _ = filters("camera", 12)
+    data = data_for(known, batch=2, steps=16)
+    mask, meas = data["mask_s"].clone(), data["meas_s"].clone()
+    with torch.no_grad():
+        clean = known.sensors["s"](data["states"])  # (B, T, K, 3)
+    t0 = 9
+    seen = mask.any(1)
+    for b, count in ((0, 2), (1, 1)):
+        earlier = [k for k in range(12) if mask[b, :t0, k].any()]
+        assert earlier, "the sequence needs active landmarks before t0"
+        fresh = [k for k in range(12) if k not in earlier][:count]
+        for k in fresh:
+            mask[b, :, k] = False
+            mask[b, t0:, k] = True
+            meas[b, t0:, k] = clean[b, t0:, k]
+        for k in range(12):  # no other landmark is first seen at t0
+            if k not in fresh and mask[b, t0, k] and not mask[b, :t0, k].any():
+                mask[b, t0, k] = False
+    assert seen.any()
+    data["mask_s"], data["meas_s"] = mask, meas
+    result = run(slam, data)
+    new_at_t0 = (result.landmark_active[:, t0] & ~result.landmark_active[:, t0 - 1]).sum(1)
+    assert new_at_t0.tolist() == [2, 1]
+    for b in range(2):
+        mean, cov, lms, joint, ll = dense_slam(
+            "camera", slam.sensors["s"], slam.measurement_noise["s"], data, b, 12, 3
+        )
+        torch.testing.assert_close(result.mean[b], mean, rtol=0, atol=1e-9)
+        torch.testing.assert_close(result.final_cov[b], joint, rtol=0, atol=1e-9)
+        torch.testing.assert_close(result.log_likelihood[b], ll, rtol=0, atol=1e-9)

@@ -105,6 +105,24 @@ def _order(present: Tensor, kept: int) -> Tensor:
     return order[:, :kept]
 
 
+def _permute_blocks(t: Tensor, perm: Tensor, dim: int = 1) -> Tensor:
+    """out[b, …, r, …] = t[b, …, perm[b, r], …] along ``dim`` (blocks / slots).
+
+    Args:
+        t: ``(B, …, N, …)`` with N at ``dim``.
+        perm: ``(B, N)`` long.
+    """
+    shape = [perm.shape[0]] + [1] * (t.ndim - 1)
+    shape[dim] = perm.shape[1]
+    return torch.gather(t, dim, perm.reshape(shape).expand(*t.shape[:dim], -1, *t.shape[dim + 1 :]))
+
+
+def _grow(cov: Tensor, size: int) -> Tensor:
+    """P ``(B, D, D)`` padded with zero rows and columns to ``(B, size, size)``."""
+    extra = size - cov.shape[-1]
+    return cov if extra == 0 else torch.nn.functional.pad(cov, (0, extra, 0, extra))
+
+
 def _slot_rows(slots: Tensor, offset: int, width: int) -> Tensor:
     """Covariance rows of slots: offset + slot·w + (0..w−1), ``(B, K·w)``."""
     lanes = torch.arange(width, device=slots.device)
@@ -208,15 +226,15 @@ def _initialise(
     block = block + eye[None, :, None, :, None] * noise[:, :, :, None, :]
     old = torch.gather(cov, 1, rows[..., None].expand(-1, -1, d)).reshape(batch, count, width, d)
     new_rows = torch.where(mask[..., None], cross, old).reshape(batch, count * width, d)
-    # Among the new slots themselves: the joint block where both are new.
-    both = (new[:, :, None, None, None] & new[:, None, None, :, None]).expand_as(block)
-    within = torch.gather(new_rows, 2, rows[:, None, :].expand(-1, count * width, -1))
-    within = torch.where(
-        both.reshape(batch, count * width, count * width),
-        block.reshape(batch, count * width, count * width),
-        within,
-    )
-    new_rows = new_rows.scatter(2, rows[:, None, :].expand(-1, count * width, -1), within)
+    # Among the slots of this call: the joint block where both are new; a padding row
+    # takes, at a new slot's column, that slot's new cross term (the block stays symmetric).
+    size = count * width
+    row_new = new[..., None].expand(-1, -1, width).reshape(batch, size)
+    both = row_new[:, :, None] & row_new[:, None, :]
+    within = torch.gather(new_rows, 2, rows[:, None, :].expand(-1, size, -1))
+    within = torch.where(both, symmetrize(block.reshape(batch, size, size)), within)
+    within = torch.where(row_new[:, :, None], within, within.mT)
+    new_rows = new_rows.scatter(2, rows[:, None, :].expand(-1, size, -1), within)
     cov = cov.scatter(1, rows[..., None].expand(-1, -1, d), new_rows)
     cov = cov.scatter(2, rows[:, None, :].expand(-1, d, -1), new_rows.mT)
     return landmarks, first, cov
@@ -351,7 +369,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
         masks = dict(masks or {})
         batch, steps = controls.shape[:2]
-        d_r, w = self.tangent_dim, self.landmark_dim
+        d_r, w, n = self.tangent_dim, self.landmark_dim, self.num_slots
         present = {}
         for name, z in measurements.items():
             seen = torch.isfinite(z).all(-1)
@@ -359,14 +377,26 @@ class EKFSLAM(ExtendedKalmanFilter):
         landmarks, map_cov, active0 = self._initial_map(
             batch, initial_mean, initial_landmarks, initial_landmark_cov, initial_active
         )
-        schedule = self._schedule(present, active0, steps)
-        cov = torch.cat(
-            (
-                torch.cat((initial_cov, initial_cov.new_zeros(batch, d_r, map_cov.shape[-1])), -1),
-                torch.cat((map_cov.new_zeros(batch, map_cov.shape[-1], d_r), map_cov), -1),
-            ),
-            1,
+        first_seen = self._first_seen(present, active0, steps)
+        # Slots in the order they become active, per sequence: the active ones are then a
+        # prefix, and each step works on the covariance of the slots active so far.
+        perm = torch.argsort(first_seen, dim=1, stable=True)
+        measurements = dict(measurements)
+        for name in self.mapping_sensors:
+            if name in measurements:
+                measurements[name] = _permute_blocks(measurements[name], perm, dim=2)
+                present[name] = _permute_blocks(present[name], perm, dim=2)
+        first_sorted = torch.gather(first_seen, 1, perm)
+        landmarks = _permute_blocks(landmarks, perm)
+        lanes = _slot_rows(perm, 0, w)
+        map_cov = map_cov.gather(1, lanes[..., None].expand(-1, -1, n * w)).gather(
+            2, lanes[:, None, :].expand(-1, n * w, -1)
         )
+        schedule = self._schedule(present, first_sorted, steps)
+        sizes = schedule["sizes"]
+        size0 = (first_sorted < 0).sum(1).amax().item() * w
+        cov = _grow(initial_cov, d_r + size0)
+        cov[:, d_r:, d_r:] = map_cov[:, :size0, :size0]
         process_cov = self.process_noise.matrix()
         chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
         order = [name for name in self.sensors if name in measurements]
@@ -389,6 +419,7 @@ class EKFSLAM(ExtendedKalmanFilter):
                     )
                     ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
                 if name in self.mapping_sensors and schedule["new_kept"][name][t]:
+                    p = _grow(p, d_r + sizes[t] * w)
                     new = schedule["new"][name][:, t]
                     index = _order(new, schedule["new_kept"][name][t])
                     new = torch.gather(new, 1, index)
@@ -399,44 +430,69 @@ class EKFSLAM(ExtendedKalmanFilter):
                     lms, first, p = _initialise(
                         lms, first, p, d_r, index, new, points, g_x, g_z, chols[name]
                     )
-            out = (mean, p[:, :d_r, :d_r], lms, _diagonal_blocks(p, d_r, w), ll, nis, count)
+            blocks = _diagonal_blocks(p, d_r, w)
+            blocks = torch.cat((blocks, blocks.new_zeros(batch, n - blocks.shape[1], w, w)), 1)
+            out = (mean, p[:, :d_r, :d_r], lms, blocks, ll, nis, count)
             return (mean, lms, first, p), out
 
         carry = (initial_mean, landmarks, landmarks, cov)
         carry, outs = scan(step, carry, steps, self.checkpoint_every)
         mean, robot_cov, lms, lm_cov, ll, nis, count = outs
+        back = torch.argsort(perm, dim=1)
+        used = {
+            name: _permute_blocks(u, back, dim=2) if name in self.mapping_sensors else u
+            for name, u in schedule["used"].items()
+        }
+        time = torch.arange(steps, device=controls.device)[None, :, None]
+        final = _grow(carry[3], self.joint_dim)
+        rows = torch.cat(
+            (torch.arange(d_r, device=perm.device).expand(batch, -1), _slot_rows(back, d_r, w)), 1
+        )
+        final = final.gather(1, rows[..., None].expand(-1, -1, self.joint_dim))
+        final = final.gather(2, rows[:, None, :].expand(-1, self.joint_dim, -1))
         return SlamResult(
             mean=mean,
             cov=robot_cov,
             log_likelihood=ll,
             nis=nis,
             count=count,
-            masks={name: schedule["used"][name] for name in order},
-            landmarks=lms,
-            landmark_cov=lm_cov,
-            landmark_active=schedule["active"],
-            final_cov=carry[3],
+            masks=used,
+            landmarks=_permute_blocks(lms, back, dim=2),
+            landmark_cov=_permute_blocks(lm_cov, back, dim=2),
+            landmark_active=first_seen[:, None, :] <= time,
+            final_cov=final,
         )
 
-    def _schedule(self, present: dict[str, Tensor], active0: Tensor, steps: int) -> dict:
+    def _first_seen(self, present: dict[str, Tensor], active0: Tensor, steps: int) -> Tensor:
+        """The step at which each slot becomes active, ``(B, N)`` long: −1 for a slot
+        active at step −1, ``steps + 1`` for one never seen by a mapping sensor."""
+        never = steps + 1
+        first_seen = torch.where(active0, -1, never).to(torch.long)
+        for name in self.mapping_sensors:
+            if name in present:
+                seen = present[name]
+                when = torch.where(seen.any(1), seen.to(torch.int8).argmax(1), never)
+                first_seen = torch.minimum(first_seen, when)
+        return first_seen
+
+    def _schedule(self, present: dict[str, Tensor], first_seen: Tensor, steps: int) -> dict:
         """Decide from the masks, once, which blocks update and which slots initialise.
 
         A slot becomes active at its first observation by any mapping sensor (the first
         one in the filter's order initialises it); a mapping sensor's block updates from
-        the step after that. Sizes per step (the most blocks any sample uses) are read to
-        the host here, so the time loop has fixed shapes and no host synchronisation.
+        the step after that. The sizes per step (the most blocks any sample uses, the
+        most slots any sample has active) are read to the host here, so the time loop has
+        fixed shapes and no host synchronisation.
+
+        Args:
+            present: sensor → ``(B, T, K)`` measured blocks (mapping sensors' in slot
+                order).
+            first_seen: ``(B, N)`` (in slot order) from :meth:`_first_seen`.
+            steps: T.
         """
-        batch, n = active0.shape
-        never = steps + 1
-        first_seen = torch.where(active0, -1, never).to(torch.long)
-        time = torch.arange(steps, device=active0.device)[None, :, None]
-        new, claimed = {}, torch.zeros(batch, steps, n, dtype=torch.bool, device=active0.device)
-        for name in self.mapping_sensors:
-            if name not in present:
-                continue
-            seen = present[name]
-            when = torch.where(seen.any(1), seen.to(torch.int8).argmax(1), never)
-            first_seen = torch.minimum(first_seen, when)
+        batch, n = first_seen.shape
+        time = torch.arange(steps, device=first_seen.device)[None, :, None]
+        new, claimed = {}, torch.zeros(batch, steps, n, dtype=torch.bool, device=time.device)
         for name in self.mapping_sensors:
             if name in present:
                 new[name] = present[name] & (time == first_seen[:, None, :]) & ~claimed
@@ -446,13 +502,8 @@ class EKFSLAM(ExtendedKalmanFilter):
             used[name] = seen & (time > first_seen[:, None, :]) if name in new else seen
         kept = {name: u.sum(-1).amax(0).tolist() for name, u in used.items()}
         new_kept = {name: u.sum(-1).amax(0).tolist() for name, u in new.items()}
-        return {
-            "used": used,
-            "kept": kept,
-            "new": new,
-            "new_kept": new_kept,
-            "active": first_seen[:, None, :] <= time,
-        }
+        sizes = (first_seen[:, None, :] <= time).sum(-1).amax(0).tolist()
+        return {"used": used, "kept": kept, "new": new, "new_kept": new_kept, "sizes": sizes}
 
     def _predict(
         self, mean: Tensor, cov: Tensor, process_cov: Tensor, control: Tensor, dt: float
@@ -506,7 +557,10 @@ class EKFSLAM(ExtendedKalmanFilter):
         )
         space = self.motion.state_space
         mean = space.normalize(space.retract(mean, delta[:, :d_r]))
-        landmarks = landmarks + delta[:, d_r:].reshape(landmarks.shape)
+        step = delta[:, d_r:].reshape(landmarks.shape[0], -1, landmarks.shape[-1])
+        landmarks = torch.cat(
+            (landmarks[:, : step.shape[1]] + step, landmarks[:, step.shape[1] :]), 1
+        )
         count = weight.sum(-1) * innov.shape[-1]
         ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
         return mean, landmarks, cov, (ll, nis, count)
