@@ -415,8 +415,13 @@ class Mount(nn.Module):
         return points @ rot + self.translation, rot.mT
 
     def calibration(self, prefix: str) -> list[Calibration]:
-        """Its position t_s (m) and, when learned, the rotation correction φ (rad), named
-        ``<prefix>.position`` and ``<prefix>.rotation_correction``."""
+        """Its position t_s (m) and, when learned, its rotation R_s as the rotation vector
+        log(R_s) (rad), named ``<prefix>.position`` and ``<prefix>.rotation``.
+
+        Both are the sensor's physical pose in the body, not the stored parameters: the
+        correction φ is relative to the initial rotation, which an exported extrinsic
+        replaces by the learned one (so φ would read 0 after a reload from the YAML, and
+        could not be compared with a true extrinsic that differs from the initial one)."""
         out = [
             Calibration(
                 f"{prefix}.position",
@@ -430,8 +435,8 @@ class Mount(nn.Module):
         if self.learn_rotation:
             out.append(
                 Calibration(
-                    f"{prefix}.rotation_correction",
-                    self.rotation_correction,
+                    f"{prefix}.rotation",
+                    so3.log(self.rotation()),
                     "rad",
                     True,
                     labels_for(3),
