@@ -298,9 +298,10 @@ def filter_around(name: str, model) -> tuple[ExtendedKalmanFilter, str]:
 @pytest.mark.parametrize("name", NAMES)
 def test_calibration_exports_and_reloads(name, tmp_path):
     example = EXAMPLES[name]
-    if example.partner is None:
-        pytest.skip(example.no_partner)
     model = example.build()
+    if example.partner is None:
+        assert not model.calibration(), "a model with calibration needs a partner"
+        pytest.skip(example.no_partner)
     initial = {c.name: c.value.detach().clone() for c in model.calibration()}
     perturb_parameters(model)
     for calib in model.calibration():
