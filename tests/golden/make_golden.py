@@ -10,8 +10,10 @@ with both update forms. Stored per scenario in ``tests/data/golden/<name>.safete
 * ``<form>.grad.<parameter>``: ∂(Σ log-likelihood)/∂θ for every learnable parameter.
 
 ``tests/test_golden.py`` rebuilds everything from the specs and compares to 1e-12.
-Run from the repository root: ``python tests/golden/make_golden.py``. Regenerate only on
-purpose (a deliberate change of behaviour), never to make a failing test pass.
+Run from the repository root: ``python tests/golden/make_golden.py [NAME ...]`` (all
+scenarios, or the named ones: a new config gets its file without touching the others).
+Regenerate only on purpose (a deliberate change of behaviour), never to make a failing
+test pass.
 """
 
 from __future__ import annotations
@@ -71,7 +73,10 @@ def main() -> None:
     from safetensors.torch import save_file
 
     torch.set_default_dtype(torch.float64)
+    wanted = set(sys.argv[1:])
     for name, (spec, sim) in SCENARIOS().items():
+        if wanted and name not in wanted:
+            continue
         tensors = golden_for(spec, sim)
         path = golden_path(name)
         path.parent.mkdir(parents=True, exist_ok=True)
