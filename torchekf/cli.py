@@ -84,10 +84,11 @@ def cmd_filter(args: argparse.Namespace) -> None:
                 {n: data[f"mask_{n}"][sl] for n in sensors},
                 return_innovations=False,
             )
-            outputs["mean"].append(result.mean.numpy())
-            outputs["cov"].append(result.cov.numpy())
-            outputs["log_likelihood"].append(result.log_likelihood.numpy())
-            outputs["nis"].append(result.nis.numpy())
+            fields = ["mean", "cov", "log_likelihood", "nis"]
+            if getattr(result, "landmarks", None) is not None:  # EKF-SLAM: the map too
+                fields += ["landmarks", "landmark_cov", "landmark_active"]
+            for field in fields:
+                outputs.setdefault(field, []).append(getattr(result, field).numpy())
     arrays = {k: np.concatenate(v) for k, v in outputs.items()}
     np.savez_compressed(args.output, **arrays)
     print(

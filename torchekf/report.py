@@ -12,6 +12,7 @@ from torchekf.parameters import Calibration
 
 __all__ = [
     "format_table",
+    "map_rmse",
     "named_calibration",
     "nis_ratio",
     "parameter_entries",
@@ -162,6 +163,18 @@ def position_rmse(ekf: ExtendedKalmanFilter, result: FilterResult, states: torch
     err = ekf.motion.state_space.local(result.mean, states)
     index = list(getattr(ekf.motion, "position_indices", range(err.shape[-1])))
     return err[..., index].pow(2).sum(-1).mean().sqrt().item()
+
+
+def map_rmse(result: FilterResult, truth: torch.Tensor) -> float:
+    """RMSE of the active landmark means after the last step against the true map.
+
+    Args:
+        result: an EKF-SLAM result (:class:`~torchekf.slam.SlamResult`).
+        truth: the true landmarks ``(N, w)``.
+    """
+    active = result.landmark_active[:, -1]
+    err = result.landmarks[:, -1] - truth.to(result.landmarks)
+    return err[active].pow(2).sum(-1).mean().sqrt().item()
 
 
 def nis_ratio(result: FilterResult) -> float:

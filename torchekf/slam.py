@@ -52,7 +52,7 @@ otherwise be kept for the gradient.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -71,7 +71,7 @@ from torchekf.models.landmark import LandmarkSensor
 from torchekf.noise import Covariance
 from torchekf.unroll import scan
 
-__all__ = ["EKFSLAM", "SlamResult", "is_mapping_sensor"]
+__all__ = ["EKFSLAM", "SlamResult", "is_mapping_sensor", "slam_version"]
 
 
 def is_mapping_sensor(model: ObservationModel) -> bool:
@@ -117,10 +117,14 @@ def _permute_blocks(t: Tensor, perm: Tensor, dim: int = 1) -> Tensor:
     return torch.gather(t, dim, perm.reshape(shape).expand(*t.shape[:dim], -1, *t.shape[dim + 1 :]))
 
 
-def _grow(cov: Tensor, size: int) -> Tensor:
-    """P ``(B, D, D)`` padded with zero rows and columns to ``(B, size, size)``."""
-    extra = size - cov.shape[-1]
-    return cov if extra == 0 else torch.nn.functional.pad(cov, (0, extra, 0, extra))
+def _grow(cov: Sequence[Tensor], size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(P_rr, P_rm, P_mm) with zero landmark rows and columns up to D = ``size``."""
+    p_rr, p_rm, p_mm = cov
+    extra = size - p_mm.shape[-1]
+    if extra == 0:
+        return p_rr, p_rm, p_mm
+    pad = torch.nn.functional.pad
+    return p_rr, pad(p_rm, (0, extra)), pad(p_mm, (0, extra, 0, extra))
 
 
 def _slot_rows(slots: Tensor, offset: int, width: int) -> Tensor:
@@ -129,78 +133,95 @@ def _slot_rows(slots: Tensor, offset: int, width: int) -> Tensor:
     return (offset + slots[..., None] * width + lanes).reshape(slots.shape[0], -1)
 
 
+def _blocks_of(slots: Tensor, width: int) -> Tensor:
+    """Columns of the slots in P_mm (or P_rm): slot·w + (0..w−1), ``(B, K·w)``."""
+    return _slot_rows(slots, 0, width)
+
+
 def _structured_update(
-    cov: Tensor,
-    robot_dim: int,
+    cov: tuple[Tensor, Tensor, Tensor],
     jac_robot: Tensor,
     jac_landmark: Tensor | None,
-    rows: Tensor | None,
+    cols: Tensor | None,
     innov: Tensor,
     weight: Tensor,
     noise_chol: Tensor,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The joint update of step 2 of the module docstring.
+) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor], Tensor, Tensor]:
+    """The joint update of step 2 of the module docstring, on P = [[P_rr, P_rm],
+    [P_rmᵀ, P_mm]] kept as its three blocks.
 
     Args:
-        cov: P ``(B, d, d)``.
-        robot_dim: d_r.
+        cov: ``(P_rr (B, d_r, d_r), P_rm (B, d_r, D), P_mm (B, D, D))``, D = A·w for the
+            A slots active so far.
         jac_robot: H_r ``(B, K, m, d_r)``.
         jac_landmark: H_m ``(B, K, m, w)``, or None for a sensor that sees no landmark.
-        rows: the measured slots' covariance rows ``(B, K·w)`` (with ``jac_landmark``).
+        cols: the measured slots' columns in P_mm ``(B, K·w)`` (with ``jac_landmark``).
         innov: y ``(B, K, m)`` (0 where unused).
         weight: 1 for used blocks, 0 else ``(B, K)``.
         noise_chol: L_R ``(m, m)``.
 
     Returns:
-        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
+        ``(δ_r (B, d_r), δ_m (B, D), P⁺ blocks, yᵀS⁻¹y (B,), log det S (B,))``, S of
+        the used blocks.
     """
+    p_rr, p_rm, p_mm = cov
     batch, k, m = innov.shape
-    d = cov.shape[-1]
-    h_r = (jac_robot * weight[..., None, None]).reshape(batch, k * m, robot_dim)
-    hp = h_r @ cov[:, :robot_dim, :]
+    size = p_mm.shape[-1]
+    h_r = (jac_robot * weight[..., None, None]).reshape(batch, k * m, -1)
+    # (HP) split into its robot and landmark columns.
+    hp_r = h_r @ p_rr
+    hp_m = h_r @ p_rm
     if jac_landmark is not None:
         width = jac_landmark.shape[-1]
         h_m = jac_landmark * weight[..., None, None]
-        slot_rows = torch.gather(cov, 1, rows[..., None].expand(-1, -1, d))
-        slot_rows = slot_rows.reshape(batch, k, width, d)
-        hp = hp + torch.einsum("bkmw,bkwd->bkmd", h_m, slot_rows).reshape(batch, k * m, d)
-    s = hp[..., :robot_dim] @ h_r.mT
+        p_mr = torch.gather(p_rm, 2, cols[:, None, :].expand(-1, p_rr.shape[-1], -1))
+        p_mr = p_mr.mT.reshape(batch, k, width, -1)
+        rows = torch.gather(p_mm, 1, cols[..., None].expand(-1, -1, size))
+        hp_r = hp_r + torch.einsum("bkmw,bkwr->bkmr", h_m, p_mr).reshape(batch, k * m, -1)
+        rows = rows.reshape(batch, k, width, size)
+        hp_m = hp_m + torch.einsum("bkmw,bkwd->bkmd", h_m, rows).reshape(batch, k * m, size)
+    s = hp_r @ h_r.mT
     if jac_landmark is not None:
-        cols = torch.gather(hp, 2, rows[:, None, :].expand(-1, k * m, -1))
-        cols = cols.reshape(batch, k * m, k, width)
-        s = s + torch.einsum("bikw,bkmw->bikm", cols, h_m).reshape(batch, k * m, k * m)
-    eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
+        at = torch.gather(hp_m, 2, cols[:, None, :].expand(-1, k * m, -1))
+        at = at.reshape(batch, k * m, k, width)
+        s = s + torch.einsum("bikw,bkmw->bikm", at, h_m).reshape(batch, k * m, k * m)
+    eye_k = torch.eye(k, dtype=s.dtype, device=s.device)
     s = symmetrize(s + torch.kron(eye_k, noise_chol @ noise_chol.mT))
     chol_s = cholesky_with_jitter(s, "the innovation covariance S")
-    white = torch.linalg.solve_triangular(chol_s, hp, upper=False)
-    white_y = torch.linalg.solve_triangular(chol_s, innov.reshape(batch, k * m, 1), upper=False)
-    delta = (white.mT @ white_y)[..., 0]
-    new_cov = symmetrize(cov - white.mT @ white)
+    eye = torch.eye(k * m, dtype=s.dtype, device=s.device).expand(batch, -1, -1)
+    inv_chol = torch.linalg.solve_triangular(chol_s, eye, upper=False)
+    white_r, white_m = inv_chol @ hp_r, inv_chol @ hp_m
+    white_y = inv_chol @ innov.reshape(batch, k * m, 1)
+    delta_r = (white_r.mT @ white_y)[..., 0]
+    delta_m = (white_m.mT @ white_y)[..., 0]
+    new = (
+        symmetrize(p_rr - white_r.mT @ white_r),
+        p_rm - white_r.mT @ white_m,
+        symmetrize(p_mm - white_m.mT @ white_m),
+    )
     nis = white_y.pow(2).sum((-1, -2))
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
     logdet = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, new_cov, nis, logdet - (k - weight.sum(-1)) * logdet_r
+    return delta_r, delta_m, new, nis, logdet - (k - weight.sum(-1)) * logdet_r
 
 
 def _initialise(
     landmarks: Tensor,
     first: Tensor,
-    cov: Tensor,
-    robot_dim: int,
+    cov: tuple[Tensor, Tensor, Tensor],
     slots: Tensor,
     new: Tensor,
     points: Tensor,
     jac_robot: Tensor,
     jac_measurement: Tensor,
     noise_chol: Tensor,
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
     """Step 3 of the module docstring for the K'' slots ``slots`` (``new`` marks the
     entries that are initialised; the others are padding and keep their values).
 
     Args:
         landmarks, first: current and first-estimate landmark means ``(B, N, w)``.
-        cov: P ``(B, d, d)``.
-        robot_dim: d_r.
+        cov: ``(P_rr, P_rm, P_mm)`` with the new slots' rows and columns (zero) in place.
         slots: ``(B, K'')`` slot indices (distinct per sample).
         new: ``(B, K'')`` bool.
         points: g(x_r, z) ``(B, K'', w)``.
@@ -209,35 +230,44 @@ def _initialise(
         noise_chol: L_R ``(m, m)``.
 
     Returns:
-        ``(landmarks, first, P)`` with the new slots set.
+        ``(landmarks, first, (P_rr, P_rm, P_mm))`` with the new slots set.
     """
+    p_rr, p_rm, p_mm = cov
     batch, count, width = points.shape
-    d = cov.shape[-1]
+    size = count * width
     mask = new[..., None]
     index = slots[..., None].expand(-1, -1, width)
     landmarks = landmarks.scatter(1, index, torch.where(mask, points, landmarks.gather(1, index)))
     first = first.scatter(1, index, torch.where(mask, points, first.gather(1, index)))
-    rows = _slot_rows(slots, robot_dim, width)
-    cross = torch.einsum("bkwr,brd->bkwd", jac_robot, cov[:, :robot_dim, :])
-    p_rr = cov[:, :robot_dim, :robot_dim]
-    block = torch.einsum("bkwr,brs,bjvs->bkwjv", jac_robot, p_rr, jac_robot)
+    cols = _blocks_of(slots, width)
+    row_new = mask.expand(-1, -1, width).reshape(batch, size)
+    # P_{new, r} = G_x P_rr: columns of P_rm.
+    g_x = jac_robot.reshape(batch, size, -1)
+    old_mr = torch.gather(p_rm, 2, cols[:, None, :].expand(-1, p_rr.shape[-1], -1))
+    p_rm = p_rm.scatter(
+        2,
+        cols[:, None, :].expand(-1, p_rr.shape[-1], -1),
+        torch.where(row_new[:, None, :], (g_x @ p_rr).mT, old_mr),
+    )
+    # P_{new, m} = G_x P_rm: rows (and columns) of P_mm; among the slots of this call the
+    # joint block G_x P_rr G_xᵀ + G_z R G_zᵀ where both are new, and a padding row takes
+    # at a new slot's column that slot's cross term (P_mm stays symmetric).
+    full = p_mm.shape[-1]
+    old = torch.gather(p_mm, 1, cols[..., None].expand(-1, -1, full))
+    rows = torch.where(row_new[..., None], g_x @ p_rm, old)
+    block = g_x @ p_rr @ g_x.mT
     noise = jac_measurement @ (noise_chol @ noise_chol.mT) @ jac_measurement.mT
-    eye = torch.eye(count, dtype=cov.dtype, device=cov.device)
-    block = block + eye[None, :, None, :, None] * noise[:, :, :, None, :]
-    old = torch.gather(cov, 1, rows[..., None].expand(-1, -1, d)).reshape(batch, count, width, d)
-    new_rows = torch.where(mask[..., None], cross, old).reshape(batch, count * width, d)
-    # Among the slots of this call: the joint block where both are new; a padding row
-    # takes, at a new slot's column, that slot's new cross term (the block stays symmetric).
-    size = count * width
-    row_new = new[..., None].expand(-1, -1, width).reshape(batch, size)
-    both = row_new[:, :, None] & row_new[:, None, :]
-    within = torch.gather(new_rows, 2, rows[:, None, :].expand(-1, size, -1))
-    within = torch.where(both, symmetrize(block.reshape(batch, size, size)), within)
+    eye = torch.eye(count, dtype=p_mm.dtype, device=p_mm.device)
+    block = block + (eye[None, :, None, :, None] * noise[:, :, :, None, :]).reshape(
+        batch, size, size
+    )
+    within = torch.gather(rows, 2, cols[:, None, :].expand(-1, size, -1))
+    within = torch.where(row_new[:, :, None] & row_new[:, None, :], symmetrize(block), within)
     within = torch.where(row_new[:, :, None], within, within.mT)
-    new_rows = new_rows.scatter(2, rows[:, None, :].expand(-1, size, -1), within)
-    cov = cov.scatter(1, rows[..., None].expand(-1, -1, d), new_rows)
-    cov = cov.scatter(2, rows[:, None, :].expand(-1, d, -1), new_rows.mT)
-    return landmarks, first, cov
+    rows = rows.scatter(2, cols[:, None, :].expand(-1, size, -1), within)
+    p_mm = p_mm.scatter(1, cols[..., None].expand(-1, -1, full), rows)
+    p_mm = p_mm.scatter(2, cols[:, None, :].expand(-1, full, -1), rows.mT)
+    return landmarks, first, (p_rr, p_rm, p_mm)
 
 
 class EKFSLAM(ExtendedKalmanFilter):
@@ -395,8 +425,11 @@ class EKFSLAM(ExtendedKalmanFilter):
         schedule = self._schedule(present, first_sorted, steps)
         sizes = schedule["sizes"]
         size0 = (first_sorted < 0).sum(1).amax().item() * w
-        cov = _grow(initial_cov, d_r + size0)
-        cov[:, d_r:, d_r:] = map_cov[:, :size0, :size0]
+        cov = (
+            initial_cov,
+            initial_cov.new_zeros(batch, d_r, size0),
+            map_cov[:, :size0, :size0],
+        )
         process_cov = self.process_noise.matrix()
         chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
         order = [name for name in self.sensors if name in measurements]
@@ -404,7 +437,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         def step(
             t: int, carry: tuple[Tensor, ...]
         ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
-            mean, lms, first, p = carry
+            mean, lms, first, *p = carry
             mean, p = self._predict(mean, p, process_cov, controls[:, t], dt)
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
@@ -419,7 +452,7 @@ class EKFSLAM(ExtendedKalmanFilter):
                     )
                     ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
                 if name in self.mapping_sensors and schedule["new_kept"][name][t]:
-                    p = _grow(p, d_r + sizes[t] * w)
+                    p = _grow(p, sizes[t] * w)
                     new = schedule["new"][name][:, t]
                     index = _order(new, schedule["new_kept"][name][t])
                     new = torch.gather(new, 1, index)
@@ -428,14 +461,14 @@ class EKFSLAM(ExtendedKalmanFilter):
                     z_new = torch.where(new[..., None], gather_blocks(z, index), 0.0)
                     points, g_x, g_z = self.sensors[name].lift(mean, z_new)
                     lms, first, p = _initialise(
-                        lms, first, p, d_r, index, new, points, g_x, g_z, chols[name]
+                        lms, first, p, index, new, points, g_x, g_z, chols[name]
                     )
-            blocks = _diagonal_blocks(p, d_r, w)
+            blocks = _diagonal_blocks(p[2], w)
             blocks = torch.cat((blocks, blocks.new_zeros(batch, n - blocks.shape[1], w, w)), 1)
-            out = (mean, p[:, :d_r, :d_r], lms, blocks, ll, nis, count)
-            return (mean, lms, first, p), out
+            out = (mean, p[0], lms, blocks, ll, nis, count)
+            return (mean, lms, first, *p), out
 
-        carry = (initial_mean, landmarks, landmarks, cov)
+        carry = (initial_mean, landmarks, landmarks, *cov)
         carry, outs = scan(step, carry, steps, self.checkpoint_every)
         mean, robot_cov, lms, lm_cov, ll, nis, count = outs
         back = torch.argsort(perm, dim=1)
@@ -444,7 +477,8 @@ class EKFSLAM(ExtendedKalmanFilter):
             for name, u in schedule["used"].items()
         }
         time = torch.arange(steps, device=controls.device)[None, :, None]
-        final = _grow(carry[3], self.joint_dim)
+        p_rr, p_rm, p_mm = _grow(carry[3:], n * w)
+        final = torch.cat((torch.cat((p_rr, p_rm), -1), torch.cat((p_rm.mT, p_mm), -1)), 1)
         rows = torch.cat(
             (torch.arange(d_r, device=perm.device).expand(batch, -1), _slot_rows(back, d_r, w)), 1
         )
@@ -506,17 +540,18 @@ class EKFSLAM(ExtendedKalmanFilter):
         return {"used": used, "kept": kept, "new": new, "new_kept": new_kept, "sizes": sizes}
 
     def _predict(
-        self, mean: Tensor, cov: Tensor, process_cov: Tensor, control: Tensor, dt: float
-    ) -> tuple[Tensor, Tensor]:
-        """Step 1: the robot moves, the landmarks stay (module docstring)."""
-        d_r = self.tangent_dim
+        self,
+        mean: Tensor,
+        cov: Sequence[Tensor],
+        process_cov: Tensor,
+        control: Tensor,
+        dt: float,
+    ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
+        """Step 1: the robot moves, the landmarks stay: P_mm is not touched."""
+        p_rr, p_rm, p_mm = cov
         nxt, jac = self.motion.jacobian(mean, control, dt)
         nxt = self.motion.state_space.normalize(nxt)
-        p_rr = symmetrize(jac @ cov[:, :d_r, :d_r] @ jac.mT + process_cov)
-        p_rm = jac @ cov[:, :d_r, d_r:]
-        top = torch.cat((p_rr, p_rm), -1)
-        bottom = torch.cat((p_rm.mT, cov[:, d_r:, d_r:]), -1)
-        return nxt, torch.cat((top, bottom), 1)
+        return nxt, (symmetrize(jac @ p_rr @ jac.mT + process_cov), jac @ p_rm, p_mm)
 
     def _update(
         self,
@@ -524,50 +559,81 @@ class EKFSLAM(ExtendedKalmanFilter):
         mean: Tensor,
         landmarks: Tensor,
         first: Tensor,
-        cov: Tensor,
+        cov: Sequence[Tensor],
         measurement: Tensor,
         used: Tensor,
         kept: int,
         noise_chol: Tensor,
-    ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
+    ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
         """Step 2 for one sensor: its ``kept`` most-used blocks of this step.
 
         Returns:
-            ``(mean, landmarks, P, (log p(y), NIS, count))``.
+            ``(mean, landmarks, (P_rr, P_rm, P_mm), (log p(y), NIS, count))``.
         """
         model = self.sensors[name]
-        d_r, w = self.tangent_dim, self.landmark_dim
         index = _order(used, kept)
         used = torch.gather(used, 1, index)
         z = gather_blocks(measurement, index)
-        jac_m, rows = None, None
+        jac_m, cols = None, None
         if name in self.mapping_sensors:
             pred, jac, jac_m, valid = model.measure(mean, gather_blocks(landmarks, index))
             if self.first_estimate_jacobians:
                 _, jac, jac_m, _ = model.measure(mean, gather_blocks(first, index))
-            rows = _slot_rows(index, d_r, w)
+            cols = _blocks_of(index, self.landmark_dim)
         else:
             pred, jac, valid = model.predict(mean, index if model.num_landmarks > 1 else None)
         use = used & valid
         weight = use.to(mean.dtype)
         z = torch.where(use[..., None], z, pred.detach())
         innov = model.measurement_space.local(pred, z) * weight[..., None]
-        delta, cov, nis, logdet = _structured_update(
-            cov, d_r, jac, jac_m, rows, innov, weight, noise_chol
+        delta_r, delta_m, cov, nis, logdet = _structured_update(
+            cov, jac, jac_m, cols, innov, weight, noise_chol
         )
         space = self.motion.state_space
-        mean = space.normalize(space.retract(mean, delta[:, :d_r]))
-        step = delta[:, d_r:].reshape(landmarks.shape[0], -1, landmarks.shape[-1])
-        landmarks = torch.cat(
-            (landmarks[:, : step.shape[1]] + step, landmarks[:, step.shape[1] :]), 1
-        )
+        mean = space.normalize(space.retract(mean, delta_r))
+        moved = delta_m.reshape(landmarks.shape[0], -1, landmarks.shape[-1])
+        rest = landmarks[:, moved.shape[1] :]
+        landmarks = torch.cat((landmarks[:, : moved.shape[1]] + moved, rest), 1)
         count = weight.sum(-1) * innov.shape[-1]
         ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
         return mean, landmarks, cov, (ll, nis, count)
 
 
-def _diagonal_blocks(cov: Tensor, robot_dim: int, width: int) -> Tensor:
-    """The landmarks' own covariances, ``(B, N, w, w)``, of P ``(B, d, d)``."""
-    batch, count = cov.shape[0], (cov.shape[-1] - robot_dim) // width
-    blocks = cov[:, robot_dim:, robot_dim:].reshape(batch, count, width, count, width)
+def _diagonal_blocks(p_mm: Tensor, width: int) -> Tensor:
+    """The landmarks' own covariances, ``(B, A, w, w)``, of P_mm ``(B, A w, A w)``."""
+    batch, count = p_mm.shape[0], p_mm.shape[-1] // width
+    blocks = p_mm.reshape(batch, count, width, count, width)
     return torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
+
+
+def slam_version(known: ExtendedKalmanFilter, like: EKFSLAM) -> tuple[EKFSLAM, Tensor]:
+    """The SLAM filter of a known-map filter (e.g. the truth of a simulation): its models
+    and values, with ``like``'s mapping sensors built without their map and ``like``'s
+    options. Compares a learned SLAM filter with the true parameters, mapping alike.
+
+    Args:
+        known: a filter whose sensors named like ``like``'s mapping sensors have maps.
+        like: the SLAM filter to mirror.
+
+    Returns:
+        ``(the SLAM filter, the true map (N, w) of the first mapping sensor)``.
+    """
+    from torchekf.spec import build_filter, filter_spec
+
+    spec = filter_spec(known)
+    truth = None
+    for name in like.mapping_sensors:
+        model = known.sensors[name]
+        if getattr(model, "landmarks", None) is None or model.num_landmarks != like.num_slots:
+            raise ValueError(
+                f"sensor {name!r} of the known-map filter needs a map of {like.num_slots} "
+                "landmarks to mirror the SLAM filter"
+            )
+        if truth is None:
+            truth = model.landmarks[:, : like.landmark_dim]
+        spec["sensors"][name]["model"].update(landmarks=None, num_landmarks=like.num_slots)
+    spec["slam"] = {
+        "first_estimate_jacobians": like.first_estimate_jacobians,
+        "checkpoint_every": like.checkpoint_every,
+    }
+    return build_filter(spec, dtype=known.process_noise.std().dtype), truth

@@ -81,13 +81,24 @@ def _resolve_path(value: str, base_dir: Path | None) -> Path:
 
 
 def random_landmarks(num: int, low, high, seed: int = 0) -> torch.Tensor:
-    """``num`` landmarks uniform in the box [low, high] (seeded). Returns ``(num, 3)``."""
+    """``num`` landmarks uniform in the box [low, high] (seeded).
+
+    Args:
+        num: K.
+        low, high: the box corners, 3 values each (or 2 for planar landmarks).
+        seed: the generator seed.
+
+    Returns:
+        ``(num, 3)`` (or ``(num, 2)``).
+    """
     low_t = torch.as_tensor(low, dtype=torch.float64)
     high_t = torch.as_tensor(high, dtype=torch.float64)
-    if low_t.shape != (3,) or high_t.shape != (3,) or (high_t <= low_t).any():
-        raise ConfigError(f"landmarks.random needs low < high, each of 3 values; got {low}, {high}")
+    if low_t.shape not in ((2,), (3,)) or high_t.shape != low_t.shape or (high_t <= low_t).any():
+        raise ConfigError(
+            f"landmarks.random needs low < high, each of 3 (or 2) values; got {low}, {high}"
+        )
     gen = torch.Generator().manual_seed(int(seed))
-    unit = torch.rand(int(num), 3, generator=gen, dtype=torch.float64)
+    unit = torch.rand(int(num), low_t.numel(), generator=gen, dtype=torch.float64)
     return (low_t + (high_t - low_t) * unit).to(torch.get_default_dtype())
 
 
