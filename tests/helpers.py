@@ -13,6 +13,16 @@ from torchekf.manifolds import VectorSpace
 from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
 from torchekf.noise import DiagonalCovariance, FullCovariance
 
+# Anchored at this file, not the working directory: run from elsewhere, a relative
+# Path("configs") finds nothing and pytest silently skips the parametrised tests.
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO_ROOT / "configs"
+
+
+def config_paths() -> list[Path]:
+    """Every training config ``configs/*.yaml`` of the repository, sorted."""
+    return sorted(CONFIG_DIR.glob("*.yaml"))
+
 
 def camera_extrinsic() -> torch.Tensor:
     return extrinsic_from_urdf(EXAMPLE_URDF, "base_link", "camera_optical_link")

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from helpers import CONFIG_DIR
 
 from torchekf.cli import main
 from torchekf.io import export_params, load_data, load_params
 from torchekf.sim import simulate_from_spec
 
-CONFIG = Path("configs/diffdrive_camera.yaml")
+CONFIG = CONFIG_DIR / "diffdrive_camera.yaml"
 
 
 def small_config(tmp_path: Path) -> Path:

@@ -4,17 +4,16 @@ the training starts at and from the true ones."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 import yaml
+from helpers import config_paths
 
 from torchekf.sim import simulate_from_spec
 from torchekf.spec import build_filter
 from training.module import filter_loss, run_filter
 
-CONFIGS = sorted(Path("configs").glob("*.yaml"))
+CONFIGS = config_paths()
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import camera_data, camera_filter
+from helpers import CONFIG_DIR, camera_data, camera_filter
 from helpers import run_camera as run
 
 from torchekf.io import export_params, load_data, load_params, save_data
 from torchekf.spec import ConfigError, build_filter, filter_spec
 
-CONFIG = "configs/diffdrive_camera.yaml"
+CONFIG = CONFIG_DIR / "diffdrive_camera.yaml"
 
 
 def test_npz_round_trip_and_nan_means_missing(tmp_path):

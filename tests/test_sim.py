@@ -7,12 +7,12 @@ import math
 import pytest
 import torch
 import yaml
-from helpers import camera_filter
+from helpers import CONFIG_DIR, camera_filter
 
 from torchekf.sim import simulate, simulate_from_spec, smooth_controls
 from torchekf.spec import ConfigError
 
-CONFIG = "configs/diffdrive_camera.yaml"
+CONFIG = CONFIG_DIR / "diffdrive_camera.yaml"
 
 
 def small_spec(**changes):

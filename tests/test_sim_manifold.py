@@ -7,12 +7,13 @@ from __future__ import annotations
 import pytest
 import torch
 import yaml
+from helpers import CONFIG_DIR
 
 from torchekf.lie_spaces import SE3Space
 from torchekf.sim import simulate_from_spec
 from torchekf.spec import ConfigError
 
-CONFIG = "configs/se3_odometry_stereo.yaml"
+CONFIG = CONFIG_DIR / "se3_odometry_stereo.yaml"
 IDENTITY = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
 

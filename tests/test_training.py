@@ -4,17 +4,33 @@ checkpoint reproduces the learned filter."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 import yaml
-from helpers import quiet_fit
+from helpers import CONFIG_DIR, config_paths, quiet_fit
 
 from torchekf.io import export_params, load_params, save_data
 from torchekf.sim import simulate_from_spec
 
-CONFIGS = sorted(Path("configs").glob("*.yaml"))
+CONFIGS = config_paths()
+LINEAR_CV = CONFIG_DIR / "linear_cv.yaml"
+
+
+# The scenarios the README documents; an empty or shrunk CONFIGS would silently skip
+# the parametrised tests below (and those of test_float32_long_runs.py).
+DOCUMENTED_CONFIGS = {
+    "ackermann_lidar",
+    "diffdrive_camera",
+    "diffdrive_encoders_range_bearing",
+    "linear_cv",
+    "quadrotor_imu_gps",
+    "se3_odometry_stereo",
+}
+
+
+def test_config_discovery_finds_every_documented_config():
+    found = {p.stem for p in CONFIGS}
+    assert found >= DOCUMENTED_CONFIGS, f"configs found in {CONFIG_DIR}: {sorted(found)}"
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)
@@ -39,20 +55,20 @@ def test_every_config_runs_with_fast_dev_run(config, tmp_path):
 
 
 def test_unknown_config_key_is_an_error(tmp_path):
-    cfg = yaml.safe_load(Path("configs/linear_cv.yaml").read_text())
+    cfg = yaml.safe_load(LINEAR_CV.read_text())
     cfg["model"]["filter"]["process_noise"]["sigma"] = 1.0
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(cfg))
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['sigma'\] in filter.process_noise"):
         quiet_fit(path, tmp_path, "--trainer.fast_dev_run", "true")
     with pytest.raises(SystemExit):
-        quiet_fit(Path("configs/linear_cv.yaml"), tmp_path, "--model.learning_rate", "3")
+        quiet_fit(LINEAR_CV, tmp_path, "--model.learning_rate", "3")
 
 
 def test_camera_learning_recovers_intrinsics_and_noise_on_a_reduced_run(tmp_path):
     """A smaller default run (64 sequences × 100 steps): the same wrong start converges."""
     cli = quiet_fit(
-        Path("configs/diffdrive_camera.yaml"),
+        CONFIG_DIR / "diffdrive_camera.yaml",
         tmp_path,
         "--data.simulation.num_sequences",
         "64",
@@ -76,7 +92,7 @@ def test_camera_learning_recovers_intrinsics_and_noise_on_a_reduced_run(tmp_path
 
 
 def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
-    cfg = yaml.safe_load(Path("configs/linear_cv.yaml").read_text())
+    cfg = yaml.safe_load(LINEAR_CV.read_text())
     sim = cfg["data"]["simulation"]
     sim.update(num_sequences=24, num_steps=50)
     train, true_filter = simulate_from_spec(sim)
@@ -109,7 +125,7 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
 def test_state_losses_and_adam_run(tmp_path):
     for loss, opt in (("state_nll", "lbfgs"), ("state_mse", "adam")):
         cli = quiet_fit(
-            Path("configs/linear_cv.yaml"),
+            LINEAR_CV,
             tmp_path / loss,
             "--trainer.max_epochs",
             "1",
@@ -131,7 +147,7 @@ def test_export_command_from_checkpoint_reproduces_learned_filter(tmp_path):
     from torchekf.cli import main
 
     cli = quiet_fit(
-        Path("configs/linear_cv.yaml"),
+        LINEAR_CV,
         tmp_path,
         "--trainer.max_epochs",
         "1",
@@ -154,7 +170,7 @@ def test_num_threads_option(tmp_path):
     previous = torch.get_num_threads()
     try:
         quiet_fit(
-            Path("configs/linear_cv.yaml"),
+            LINEAR_CV,
             tmp_path,
             "--trainer.fast_dev_run",
             "true",
@@ -172,7 +188,7 @@ def test_num_threads_option(tmp_path):
         torch.set_num_threads(previous)
     with pytest.raises(ValueError, match="num_threads must be >= 1"):
         quiet_fit(
-            Path("configs/linear_cv.yaml"),
+            LINEAR_CV,
             tmp_path,
             "--trainer.fast_dev_run",
             "true",
