@@ -54,7 +54,13 @@ def naive_camera_ekf(ekf, controls, z, mask, x0, P0, dt):
 
     Own motion and projection formulas, Jacobians by torch.autograd.functional on a
     single sample, all measured landmarks stacked into one vector, gain by a dense
-    solve, Joseph form.
+    solve, Joseph form. A measured landmark whose predicted depth is not beyond the
+    minimum depth (behind the camera) is left out.
+
+    Returns:
+        dict with ``mean (T, 3)``, ``cov (T, 3, 3)``, ``log_likelihood (T,)``, ``nis (T,)``,
+        ``innovation (T, K, 3)`` and the per-block ``innovation_cov`` S_k = H_k P⁻ H_kᵀ + R
+        ``(T, K, 3, 3)`` (zero for the blocks not used), ``used (T, K)``.
     """
     cam = ekf.sensors["camera"]
     Q = ekf.process_noise.matrix().detach()
@@ -89,21 +95,32 @@ def naive_camera_ekf(ekf, controls, z, mask, x0, P0, dt):
         return torch.stack(((fx * pc[0] + s * pc[1]) / pc[2] + cx, fy * pc[1] / pc[2] + cy, pc[2]))
 
     x, P = x0.clone(), P0.clone()
-    means, covs, lls = [], [], []
-    for t in range(controls.shape[0]):
+    num = lms.shape[0]
+    steps = controls.shape[0]
+    out = {
+        "mean": torch.zeros(steps, 3),
+        "cov": torch.zeros(steps, 3, 3),
+        "log_likelihood": torch.zeros(steps),
+        "nis": torch.zeros(steps),
+        "innovation": torch.zeros(steps, num, 3),
+        "innovation_cov": torch.zeros(steps, num, 3, 3),
+        "used": torch.zeros(steps, num, dtype=torch.bool),
+    }
+    for t in range(steps):
         F = torch.autograd.functional.jacobian(lambda xx, u=controls[t]: f(xx, u), x)
         x = f(x, controls[t])
         x[2] = wrap_angle(x[2])
         P = F @ P @ F.T + Q
-        ks = [
-            k for k in range(lms.shape[0]) if mask[t, k] and float(h(x, k)[2]) > cam.depth_range[0]
-        ]
-        ll = torch.zeros(())
+        ks = [k for k in range(num) if mask[t, k] and float(h(x, k)[2]) > cam.depth_range[0]]
         if ks:
-            Hs = torch.cat(
-                [torch.autograd.functional.jacobian(lambda xx, k=k: h(xx, k), x) for k in ks]
-            )
-            y = torch.cat([z[t, k] - h(x, k) for k in ks])
+            blocks = [torch.autograd.functional.jacobian(lambda xx, k=k: h(xx, k), x) for k in ks]
+            Hs = torch.cat(blocks)
+            ys = [z[t, k] - h(x, k) for k in ks]
+            y = torch.cat(ys)
+            for k, Hk, yk in zip(ks, blocks, ys):
+                out["innovation"][t, k] = yk
+                out["innovation_cov"][t, k] = Hk @ P @ Hk.T + R
+                out["used"][t, k] = True
             Rb = torch.block_diag(*[R] * len(ks))
             S = Hs @ P @ Hs.T + Rb
             K = torch.linalg.solve(S, Hs @ P).T
@@ -111,13 +128,14 @@ def naive_camera_ekf(ekf, controls, z, mask, x0, P0, dt):
             x[2] = wrap_angle(x[2])
             A = torch.eye(3) - K @ Hs
             P = A @ P @ A.T + K @ Rb @ K.T
-            ll = -0.5 * (
-                y @ torch.linalg.solve(S, y) + torch.logdet(S) + len(y) * math.log(2 * math.pi)
+            nis = y @ torch.linalg.solve(S, y)
+            out["nis"][t] = nis
+            out["log_likelihood"][t] = -0.5 * (
+                nis + torch.logdet(S) + len(y) * math.log(2 * math.pi)
             )
-        means.append(x)
-        covs.append(P)
-        lls.append(ll)
-    return torch.stack(means), torch.stack(covs), torch.stack(lls)
+        out["mean"][t] = x
+        out["cov"][t] = P
+    return out
 
 
 # ---------------------------------------------------------------- exactness
@@ -155,7 +173,9 @@ def test_ekf_equals_exact_kalman_filter_on_linear_model():
     dt = 0.1
     controls = torch.zeros(z.shape[0], z.shape[1], 1)
     res = ekf(controls, {"pos": z}, x0, p0, dt, {"pos": mask})
-    F = ekf.motion.transition(dt, x0).numpy()
+    # Constant velocity from its definition (p⁺ = p + τ v, v⁺ = v), not from the model.
+    eye = np.eye(2)
+    F = np.block([[eye, dt * eye], [np.zeros((2, 2)), eye]])
     Q = ekf.process_noise.matrix().detach().numpy()
     R = ekf.measurement_noise["pos"].matrix().detach().numpy()
     for b in range(z.shape[0]):
@@ -173,13 +193,22 @@ def test_ekf_equals_exact_kalman_filter_on_linear_model():
 def test_batched_ekf_equals_naive_per_sample_ekf(full_r):
     ekf = camera_filter(full_r=full_r, skew=1.5)
     data = camera_data(ekf, batch=3, steps=25)
-    # Force a step with every measurement masked and one landmark left measured while
-    # it is behind the robot's camera in the estimate's neighbourhood.
+    # Force a step with every measurement masked, and at step 3 one measured landmark
+    # per sequence that is far behind the camera (depth < −2 m at the true pose, so
+    # also at the estimate): valid() must drop it, as the reference does.
     data["mask_camera"][:, 7] = False
     assert data["mask_camera"].any(-1).float().mean() > 0.5
+    cam = ekf.sensors["camera"]
+    depth = cam(data["states"][:, 3])[..., 2]
+    behind = depth.argmin(-1)
+    assert (depth.min(-1).values < -2.0).all()
+    rows = torch.arange(3)
+    data["mask_camera"][rows, 3, behind] = True
+    data["meas_camera"][rows, 3, behind] = torch.tensor([300.0, 200.0, 3.0])
     res = run(ekf, data)
+    assert not res.masks["camera"][rows, 3, behind].any()  # measured, but not used
     for b in range(3):
-        m, P, ll = naive_camera_ekf(
+        ref = naive_camera_ekf(
             ekf,
             data["controls"][b],
             data["meas_camera"][b],
@@ -188,9 +217,17 @@ def test_batched_ekf_equals_naive_per_sample_ekf(full_r):
             data["initial_cov"][b],
             0.1,
         )
-        torch.testing.assert_close(res.mean[b], m, rtol=0, atol=1e-9)
-        torch.testing.assert_close(res.cov[b], P, rtol=0, atol=1e-10)
-        torch.testing.assert_close(res.log_likelihood[b], ll, rtol=0, atol=1e-8)
+        assert torch.equal(res.masks["camera"][b], ref["used"])
+        torch.testing.assert_close(res.mean[b], ref["mean"], rtol=0, atol=1e-9)
+        torch.testing.assert_close(res.cov[b], ref["cov"], rtol=0, atol=1e-10)
+        torch.testing.assert_close(res.log_likelihood[b], ref["log_likelihood"], rtol=0, atol=1e-8)
+        torch.testing.assert_close(res.nis[b], ref["nis"], rtol=0, atol=1e-8)
+        torch.testing.assert_close(
+            res.innovations["camera"][b], ref["innovation"], rtol=0, atol=1e-9
+        )
+        torch.testing.assert_close(
+            res.innovation_covs["camera"][b], ref["innovation_cov"], rtol=1e-12, atol=1e-9
+        )
     assert (res.log_likelihood[:, 7] == 0).all() and (res.count[:, 7] == 0).all()
 
 
