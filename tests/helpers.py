@@ -10,8 +10,15 @@ from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter
 from torchekf.lie_spaces import ProductSpace, SO3Space
 from torchekf.manifolds import VectorSpace
-from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
+from torchekf.models import (
+    DifferentialDrive,
+    MotionModel,
+    ObservationModel,
+    PinholeDepthCamera,
+    PinholeIntrinsics,
+)
 from torchekf.noise import DiagonalCovariance, FullCovariance
+from torchekf.spec import MOTION_MODELS, OBSERVATION_MODELS
 
 # Anchored at this file, not the working directory: run from elsewhere, a relative
 # Path("configs") finds nothing and pytest silently skips the parametrised tests.
@@ -138,3 +145,39 @@ def quiet_fit(config: Path, tmp_path: Path, *extra: str):
         *extra,
     ]
     return cli_main(args)
+
+
+def model_from_spec(spec: dict) -> MotionModel | ObservationModel:
+    """Rebuild one built-in model from its ``spec()`` (a nested ``base`` spec too).
+
+    The one place in the tests that knows how a model spec maps to a constructor.
+    """
+    kwargs = {k: v for k, v in spec.items() if k != "class"}
+    if isinstance(kwargs.get("base"), dict):
+        kwargs["base"] = model_from_spec(kwargs["base"])
+    cls = MOTION_MODELS.get(spec["class"]) or OBSERVATION_MODELS[spec["class"]]
+    return cls(**kwargs)
+
+
+def model_outputs(model: MotionModel | ObservationModel, *args) -> dict[str, torch.Tensor]:
+    """Everything a model rebuilt from its spec must reproduce, as one dict of tensors.
+
+    Args:
+        model: a motion model (``args`` = state ``(*B, n)``, control ``(*B, du)``, dt) or an
+            observation model (``args`` = state ``(*B, n)``).
+
+    Returns:
+        ``forward``, every output of ``jacobian`` (``jacobian.0``, ``jacobian.1``), ``valid``
+        for observation models, every ``state_dict`` entry (``state.<name>``) and whether it
+        is a learnable parameter (``learnable.<name>``, a bool tensor).
+    """
+    out = {"forward": model(*args)}
+    for i, value in enumerate(model.jacobian(*args)):
+        out[f"jacobian.{i}"] = value
+    if isinstance(model, ObservationModel):
+        out["valid"] = model.valid(*args)
+    params = dict(model.named_parameters())
+    for name, value in model.state_dict().items():
+        out[f"state.{name}"] = value
+        out[f"learnable.{name}"] = torch.tensor(name in params)
+    return out

@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import central_difference, model_from_spec, model_outputs
 
 from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SO3Space
@@ -181,9 +181,18 @@ def test_validation_and_spec():
         IMU(accel="acc")
     with pytest.raises(ValueError):
         IMU(imu_rotation=2 * torch.eye(3))
-    imu = IMU(full_space(), lever_arm=[0.1, 0.0, 0.0])
+    # Nothing at its default: a field lost from spec() changes the rebuilt model.
+    imu = IMU(
+        full_space(),
+        imu_rotation=so3.exp(torch.tensor([0.3, -0.2, 0.5])),
+        lever_arm=[0.1, -0.05, 0.2],
+        learn_lever_arm=True,
+        gravity=9.7,
+    )
     with pytest.raises(ValueError):
         imu(torch.zeros(5))
     spec = imu.spec()
     assert spec["class"] == "IMU" and spec["accel"] == "a" and spec["angular_accel"] == "alpha"
-    assert IMU(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+    again = model_from_spec(spec)
+    x = random_state(full_space(), (3,), torch.Generator().manual_seed(8))
+    torch.testing.assert_close(model_outputs(again, x), model_outputs(imu, x), rtol=0, atol=1e-15)

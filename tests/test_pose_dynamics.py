@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import central_difference, model_from_spec, model_outputs
 
 from torchekf.lie import se3
 from torchekf.lie_spaces import SE3Space
@@ -134,4 +134,12 @@ def test_validation_and_spec():
         model(torch.zeros(18), torch.zeros(4), DT)
     spec = model.spec()
     assert spec["class"] == "RigidBodyDynamics"
-    assert RigidBodyDynamics(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+    gen = torch.Generator().manual_seed(12)
+    x, u = random_state((3,), gen), torch.randn(3, 6, generator=gen)
+    for m in (model, RigidBodyDynamics(mass=0.7, inertia=full_inertia(), learn_mass=True)):
+        torch.testing.assert_close(
+            model_outputs(model_from_spec(m.spec()), x, u, DT),
+            model_outputs(m, x, u, DT),
+            rtol=1e-14,
+            atol=1e-14,
+        )

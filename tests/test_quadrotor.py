@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import central_difference, model_from_spec, model_outputs
 
 from torchekf.lie import so3
 from torchekf.models.base import MotionModel
@@ -179,12 +179,26 @@ def test_validation_and_spec():
         QuadrotorDynamics(mass=-1.0)
     with pytest.raises(ValueError):
         QuadrotorDynamics(inertia=full_inertia(), learn_inertia=True)
-    model = QuadrotorDynamics(mass=1.5, inertia=J_DIAG)
+    model = QuadrotorDynamics(mass=1.5, inertia=J_DIAG, gravity=9.7, learn_inertia=True)
     with pytest.raises(ValueError):
         model(torch.zeros(17), torch.zeros(4), DT)
     spec = model.spec()
     assert spec["class"] == "QuadrotorDynamics" and spec["mass"] == pytest.approx(1.5)
-    assert QuadrotorDynamics(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+    gen = torch.Generator().manual_seed(9)
+    x, u = random_state((3,), gen), random_control((3,), gen)
+    torch.testing.assert_close(
+        model_outputs(model_from_spec(spec), x, u, DT),
+        model_outputs(model, x, u, DT),
+        rtol=1e-14,
+        atol=1e-14,
+    )
+    full = QuadrotorDynamics(mass=0.8, inertia=full_inertia(), learn_mass=True)
+    torch.testing.assert_close(
+        model_outputs(model_from_spec(full.spec()), x, u, DT),
+        model_outputs(full, x, u, DT),
+        rtol=1e-14,
+        atol=1e-14,
+    )
 
 
 # --- acceleration state ------------------------------------------------------------------
@@ -238,6 +252,12 @@ def test_acceleration_state_is_the_end_of_step_acceleration_and_the_rest_is_unch
     torch.testing.assert_close(out[12:15], DT * out[18:21], atol=1e-14, rtol=0)
     spec = model.spec()
     assert spec["acceleration_state"] is True
-    assert QuadrotorDynamics(**{k: v for k, v in spec.items() if k != "class"}).spec() == spec
+    xa = with_acceleration(x, gen)
+    torch.testing.assert_close(
+        model_outputs(model_from_spec(spec), xa, u, DT),
+        model_outputs(model, xa, u, DT),
+        rtol=1e-14,
+        atol=1e-14,
+    )
     with pytest.raises(ValueError, match=r"state must have shape \(\*B, 21\)"):
         model(x, u, DT)

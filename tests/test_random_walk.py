@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import central_difference, model_from_spec, model_outputs
 
 from torchekf.filter import ExtendedKalmanFilter
 from torchekf.lie import so3
@@ -130,8 +130,23 @@ def test_spec_round_trip_and_filter_building():
     )
     assert isinstance(ekf.motion, RandomWalkStates)
     assert ekf.sensors["gps"].state_space == model.state_space  # the motion model's space
+    gen = torch.Generator().manual_seed(4)
+    x, u = random_inputs(model, (3,), gen)
+    torch.testing.assert_close(
+        model_outputs(model_from_spec(spec), x, u, DT),
+        model_outputs(model, x, u, DT),
+        rtol=1e-14,
+        atol=1e-14,
+    )
+    # Through the filter spec as well: the rebuilt filter's models, not its spec, compared.
     again = build_filter(filter_spec(ekf))
-    assert filter_spec(again) == filter_spec(ekf)
+    torch.testing.assert_close(
+        model_outputs(again.motion, x, u, DT), model_outputs(ekf.motion, x, u, DT), rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        model_outputs(again.sensors["gps"], x), model_outputs(ekf.sensors["gps"], x), rtol=0, atol=0
+    )
+    torch.testing.assert_close(again.state_dict(), ekf.state_dict(), rtol=0, atol=0)
 
 
 def test_bad_arguments():

@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from helpers import central_difference
+from helpers import central_difference, model_from_spec, model_outputs
 from torch.func import jacfwd, vmap
 
 from torchekf.filter import ExtendedKalmanFilter
@@ -24,7 +24,6 @@ from torchekf.models.rigid_body import (
     SE3Odometry,
 )
 from torchekf.noise import DiagonalCovariance
-from torchekf.spec import MOTION_MODELS
 
 BATCH_SHAPES = [(), (1,), (3, 2)]
 MODELS = {
@@ -295,9 +294,13 @@ def test_attributes_and_spec(name):
     space = model.state_space
     assert len(model.tangent_names) == space.tangent_dim
     assert (space.dim, space.tangent_dim) in ((9, 3), (4, 3), (12, 6))
-    spec = model.spec()
-    cls = MOTION_MODELS[spec["class"]]
-    assert cls is type(model) and cls(**{k: v for k, v in spec.items() if k != "class"})
+    again = model_from_spec(model.spec())
+    assert type(again) is type(model)
+    gen = torch.Generator().manual_seed(13)
+    x, u = random_state(model, (3,), gen), random_control(model, (3,), gen)
+    torch.testing.assert_close(
+        model_outputs(again, x, u, DT), model_outputs(model, x, u, DT), rtol=0, atol=0
+    )
     if space.tangent_dim == 6:
         assert model.position_indices == (0, 1, 2)
 
