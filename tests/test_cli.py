@@ -66,20 +66,22 @@ def test_simulate_then_filter_matches_the_library(tmp_path):
         ]
     )
     with np.load(out_path) as est:
-        assert est["mean"].shape == (5, 12, 3)
-        assert est["cov"].shape == (5, 12, 3, 3)
-        assert est["log_likelihood"].shape == (5, 12)
-        mean, ll = est["mean"], est["log_likelihood"]
-    ref = true_filter(
-        data["controls"],
-        {"camera": data["meas_camera"]},
-        data["initial_mean"],
-        data["initial_cov"],
-        0.1,
-        {"camera": data["mask_camera"]},
-    )
-    np.testing.assert_allclose(mean, ref.mean.detach().numpy(), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ll, ref.log_likelihood.detach().numpy(), rtol=0, atol=1e-10)
+        written_arrays = {k: est[k] for k in est.files}
+    shapes = {"mean": (5, 12, 3), "cov": (5, 12, 3, 3), "log_likelihood": (5, 12), "nis": (5, 12)}
+    assert {k: v.shape for k, v in written_arrays.items()} == shapes
+    # The Python API on the same files, all sequences in one batch (the CLI ran chunks of 2).
+    with torch.no_grad():
+        ref = written(
+            data["controls"],
+            {"camera": data["meas_camera"]},
+            data["initial_mean"],
+            data["initial_cov"],
+            dt,
+            {"camera": data["mask_camera"]},
+        )
+    assert (ref.nis > 0).any()
+    for key, value in written_arrays.items():
+        np.testing.assert_allclose(value, getattr(ref, key).numpy(), rtol=1e-12, atol=1e-12)
 
 
 def test_filter_refuses_a_dt_mismatch(tmp_path):
