@@ -181,3 +181,17 @@ def model_outputs(model: MotionModel | ObservationModel, *args) -> dict[str, tor
         out[f"state.{name}"] = value
         out[f"learnable.{name}"] = torch.tensor(name in params)
     return out
+
+
+def run_npz(ekf, data, **kw):
+    """Run ``ekf`` on a data dict of the npz format, every ``meas_<name>`` sensor in it."""
+    sensors = [k[5:] for k in data if k.startswith("meas_")]
+    return ekf(
+        data["controls"],
+        {n: data[f"meas_{n}"] for n in sensors},
+        data["initial_mean"],
+        data["initial_cov"],
+        float(data["dt"]),
+        {n: data[f"mask_{n}"] for n in sensors if f"mask_{n}" in data},
+        **kw,
+    )

@@ -1,16 +1,22 @@
-"""The Lightning layer: every config runs, learning recovers the true parameters on a
-reduced scenario, npz data gives the same result as simulated data, export from a
-checkpoint reproduces the learned filter."""
+"""The Lightning layer: every config runs and its exported params rebuild the trained
+filter (with and without the safetensors file), learning recovers the true parameters on
+a reduced scenario, the linear_cv fit reaches an independent maximum-likelihood estimate,
+npz data gives the same result as simulated data, the state losses are the documented
+ones, export from a checkpoint reproduces the learned filter."""
 
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
 import yaml
-from helpers import CONFIG_DIR, config_paths, quiet_fit
+from helpers import CONFIG_DIR, config_paths, quiet_fit, run_npz
 
 from torchekf.io import export_params, load_params, save_data
+from torchekf.report import parameter_values
 from torchekf.sim import simulate_from_spec
+from torchekf.spec import build_filter
 
 CONFIGS = config_paths()
 LINEAR_CV = CONFIG_DIR / "linear_cv.yaml"
@@ -48,10 +54,25 @@ def test_every_config_runs_with_fast_dev_run(config, tmp_path):
         "2",
     )
     assert torch.isfinite(cli.trainer.callback_metrics["train_loss"])
-    ekf, dt = load_params(tmp_path / "learned.yaml")
+    trained, summary = cli.model.ekf, cli.model.summary
+    learned = summary["learned"]
+    assert set(learned) == set(summary["true"])
+    assert learned != pytest.approx(summary["initial"], rel=1e-9)  # the one step moved them
+    # The exported pair rebuilds the trained filter bit for bit ...
+    exact, dt = load_params(tmp_path / "learned.yaml")
     assert dt == yaml.safe_load(config.read_text())["data"]["simulation"]["dt"]
-    learned = cli.model.summary["learned"]
-    assert set(learned) == set(cli.model.summary["true"])
+    torch.testing.assert_close(exact.state_dict(), trained.state_dict(), rtol=0, atol=0)
+    # ... and the YAML alone to float64 round-off: the same values and the same filter
+    # outputs on the held-out sequences (its parameterisation may differ, e.g. intrinsics).
+    (tmp_path / "learned.safetensors").unlink()
+    from_yaml, _ = load_params(tmp_path / "learned.yaml")
+    assert parameter_values(from_yaml) == pytest.approx(learned, rel=1e-12, abs=1e-15)
+    data = cli.datamodule.val_data
+    with torch.no_grad():
+        a, b = run_npz(trained, data), run_npz(from_yaml, data)
+    assert a.count.sum() > 0
+    for name in ("mean", "cov", "log_likelihood", "nis"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-10, atol=1e-10)
 
 
 def test_unknown_config_key_is_an_error(tmp_path):
@@ -80,15 +101,78 @@ def test_camera_learning_recovers_intrinsics_and_noise_on_a_reduced_run(tmp_path
         "6",
     )
     s = cli.model.summary
-    learned, true = s["learned"], s["true"]
+    learned, true, initial = s["learned"], s["true"], s["initial"]
+    # The start is the config's stated wrong one: σ ×3 or ÷3, f ±10 %, c ±20 px.
+    assert initial["camera.fx"] == pytest.approx(1.1 * true["camera.fx"])
+    assert initial["camera.fy"] == pytest.approx(0.9 * true["camera.fy"])
+    assert initial["camera.cx"] == pytest.approx(true["camera.cx"] + 20.0)
+    assert initial["camera.cy"] == pytest.approx(true["camera.cy"] - 20.0)
+    stds = [k for k in true if ".std[" in k]
+    assert len(stds) == 6
+    for key in stds:
+        assert initial[key] in (pytest.approx(3 * true[key]), pytest.approx(true[key] / 3)), key
     for key in ("camera.fx", "camera.fy"):
         assert abs(learned[key] / true[key] - 1) < 0.005, key
     for key in ("camera.cx", "camera.cy"):
         assert abs(learned[key] - true[key]) < 1.0, key
-    for key in [k for k in true if ".std[" in k]:
+    for key in stds:
         assert abs(learned[key] / true[key] - 1) < 0.10, key  # fewer data: looser than 5 %
     rmse, ref = s["held_out"]["position_rmse"], s["held_out_true_params"]["position_rmse"]
     assert rmse < 1.02 * ref
+
+
+def constant_velocity_nll(log_q, log_r, data):
+    """Mean innovation NLL per step of the 2-D constant-velocity KF with position fixes,
+    written from the equations (F = [[I, τI], [0, I]], H = [I, 0], Q = diag(σ_q²),
+    R = diag(σ_r²), Joseph update), batched over sequences, differentiable in log σ.
+
+    Args: log_q ``(4,)``, log_r ``(2,)``; data in the npz format (sensor ``position``).
+    """
+    dt = float(data["dt"])
+    z = data["meas_position"][:, :, 0]
+    measured = data["mask_position"][:, :, 0] & torch.isfinite(z).all(-1)
+    eye = torch.eye(2)
+    F = torch.cat((torch.cat((eye, dt * eye), 1), torch.cat((0 * eye, eye), 1)), 0)
+    H = torch.cat((eye, 0 * eye), 1)
+    Q, R = torch.diag(torch.exp(2 * log_q)), torch.diag(torch.exp(2 * log_r))
+    x, P = data["initial_mean"], data["initial_cov"]
+    total = 0.0
+    for t in range(z.shape[1]):
+        x, P = x @ F.T, F @ P @ F.T + Q
+        ok = measured[:, t]
+        y = torch.where(ok[:, None], z[:, t] - x @ H.T, 0.0)
+        S = H @ P @ H.T + R
+        K = torch.linalg.solve(S, H @ P).mT
+        A = torch.eye(4) - K @ H
+        x = x + ok[:, None] * (K @ y[..., None])[..., 0]
+        P = torch.where(ok[:, None, None], A @ P @ A.mT + K @ R @ K.mT, P)
+        nis = (y[:, None, :] @ torch.linalg.solve(S, y[..., None]))[:, 0, 0]
+        nll = 0.5 * (nis + torch.logdet(S) + 2 * math.log(2 * math.pi))
+        total = total + (ok * nll).sum()
+    return total / (z.shape[0] * z.shape[1])
+
+
+def constant_velocity_mle(data, start_std: list[float]) -> list[float]:
+    """The maximum-likelihood (σ_q, σ_r) of :func:`constant_velocity_nll`: L-BFGS run to a
+    gradient of 1e-12 from ``start_std`` (6 values)."""
+    log_std = torch.log(torch.tensor(start_std)).requires_grad_()
+    opt = torch.optim.LBFGS(
+        [log_std],
+        max_iter=200,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-12,
+        tolerance_change=1e-15,
+    )
+
+    def closure():
+        opt.zero_grad()
+        loss = constant_velocity_nll(log_std[:4], log_std[4:], data)
+        loss.backward()
+        return loss
+
+    for _ in range(3):
+        opt.step(closure)
+    return torch.exp(log_std).detach().tolist()
 
 
 def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
@@ -116,31 +200,62 @@ def test_npz_data_gives_the_same_learning_as_simulated_data(tmp_path):
     b = quiet_fit(b_path, tmp_path / "b").model.summary
     for key in a["learned"]:
         assert a["learned"][key] == pytest.approx(b["learned"][key], rel=1e-9), key
-    assert a["learned"]["Q.std[px]"] != pytest.approx(0.15)  # it did learn
+    # It learned the maximum-likelihood σ of these data, computed independently (from the
+    # truth): the design notes measured agreement to 3e-7; L-BFGS stops within 1e-5.
+    true_std = [a["true"][k] for k in a["learned"]]
+    mle = dict(zip(a["learned"], constant_velocity_mle(train, true_std)))
+    assert a["learned"] == pytest.approx(mle, rel=1e-5)
     # The reference filter (here: the truth) is reported and evaluated like the simulator's.
     assert b["true"] == pytest.approx(a["true"], rel=1e-12)
     assert b["held_out_true_params"] == pytest.approx(a["held_out_true_params"], rel=1e-9)
 
 
-def test_state_losses_and_adam_run(tmp_path):
-    for loss, opt in (("state_nll", "lbfgs"), ("state_mse", "adam")):
-        cli = quiet_fit(
-            LINEAR_CV,
-            tmp_path / loss,
-            "--trainer.max_epochs",
-            "1",
-            "--data.simulation.num_sequences",
-            "8",
-            "--data.simulation.num_steps",
-            "20",
-            "--data.num_val_sequences",
-            "2",
-            "--model.loss",
-            loss,
-            "--model.optimizer",
-            f"{{name: {opt}}}",
+@pytest.mark.parametrize("loss", ["state_nll", "state_mse"])
+def test_state_losses_are_the_documented_ones_and_drive_adam(loss, tmp_path):
+    """One full-batch epoch is one Adam step: the logged loss is the documented loss at the
+    start, written here from its definition (e = x − x̂ on this vector state),
+
+        state_mse = (1/BT) Σ ‖e‖²,   state_nll = (1/BT) Σ ½ (eᵀP⁻¹e + log det P + d log 2π),
+
+    and Adam's first step moves every parameter by lr against the sign of its gradient
+    (of that loss, by autograd through the filter)."""
+    lr = 0.05
+    cli = quiet_fit(
+        LINEAR_CV,
+        tmp_path,
+        "--trainer.max_epochs",
+        "1",
+        "--data.simulation.num_sequences",
+        "8",
+        "--data.simulation.num_steps",
+        "20",
+        "--data.num_val_sequences",
+        "2",
+        "--model.loss",
+        loss,
+        "--model.optimizer",
+        f"{{name: adam, lr: {lr}}}",
+    )
+    data = cli.datamodule.train_data
+    start = build_filter(yaml.safe_load(LINEAR_CV.read_text())["model"]["filter"])
+    res = run_npz(start, data)
+    err = data["states"] - res.mean
+    if loss == "state_mse":
+        value = err.pow(2).sum(-1).mean()
+    else:
+        quad = (err[..., None, :] @ torch.linalg.solve(res.cov, err[..., None]))[..., 0, 0]
+        value = 0.5 * (quad + torch.logdet(res.cov) + 4 * math.log(2 * math.pi)).mean()
+    logged = cli.trainer.callback_metrics["train_loss"]
+    torch.testing.assert_close(logged, value.detach(), rtol=1e-12, atol=0)
+    value.backward()
+    moved = dict(cli.model.ekf.named_parameters())
+    for name, p in start.named_parameters():
+        # Bias-corrected first moments m̂ = g, v̂ = g²: the step is lr·g/(|g| + ε), ε = 1e-8.
+        assert (p.grad.abs() > 1e-4).all(), name
+        expected = p.detach() - lr * p.grad / (p.grad.abs() + 1e-8)
+        torch.testing.assert_close(
+            moved[name].detach(), expected, rtol=0, atol=1e-12, msg=lambda m, n=name: f"{n}: {m}"
         )
-        assert torch.isfinite(cli.trainer.callback_metrics["train_loss"])
 
 
 def test_export_command_from_checkpoint_reproduces_learned_filter(tmp_path):
