@@ -54,14 +54,15 @@ def test_every_config_runs_with_fast_dev_run(config, tmp_path):
         "2",
     )
     assert torch.isfinite(cli.trainer.callback_metrics["train_loss"])
-    trained, summary = cli.model.ekf, cli.model.summary
-    learned = summary["learned"]
-    assert set(learned) == set(summary["true"])
-    assert learned != pytest.approx(summary["initial"], rel=1e-9)  # the one step moved them
-    # The exported pair rebuilds the trained filter bit for bit ...
-    exact, dt = load_params(tmp_path / "learned.yaml")
+    ekf, dt = load_params(tmp_path / "learned.yaml")
     assert dt == yaml.safe_load(config.read_text())["data"]["simulation"]["dt"]
-    torch.testing.assert_close(exact.state_dict(), trained.state_dict(), rtol=0, atol=0)
+    learned = cli.model.summary["learned"]
+    # Every learned value has its truth (the true filter also reports its fixed values).
+    assert learned and set(learned) <= set(cli.model.summary["true"])
+    trained = cli.model.ekf
+    assert learned != pytest.approx(cli.model.summary["initial"], rel=1e-9)  # the step moved
+    # The exported pair rebuilds the trained filter bit for bit ...
+    torch.testing.assert_close(ekf.state_dict(), trained.state_dict(), rtol=0, atol=0)
     # ... and the YAML alone to float64 round-off: the same values and the same filter
     # outputs on the held-out sequences (its parameterisation may differ, e.g. intrinsics).
     (tmp_path / "learned.safetensors").unlink()
