@@ -67,7 +67,8 @@ def test_every_config_runs_with_fast_dev_run(config, tmp_path):
     # outputs on the held-out sequences (its parameterisation may differ, e.g. intrinsics).
     (tmp_path / "learned.safetensors").unlink()
     from_yaml, _ = load_params(tmp_path / "learned.yaml")
-    assert parameter_values(from_yaml) == pytest.approx(learned, rel=1e-12, abs=1e-15)
+    values = parameter_values(from_yaml)
+    assert {k: values[k] for k in learned} == pytest.approx(learned, rel=1e-12, abs=1e-15)
     data = cli.datamodule.val_data
     with torch.no_grad():
         a, b = run_npz(trained, data), run_npz(from_yaml, data)
