@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``torchekf`` console script."""
+    from torchekf.memory import return_freed_memory
+
+    return_freed_memory()
     args = build_parser().parse_args(argv)
     if getattr(args, "batch_size", 1) is not None and getattr(args, "batch_size", 1) < 0:
         raise SystemExit("error: --batch-size must be >= 0")

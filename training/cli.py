@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from lightning.pytorch.cli import LightningCLI
 
+from torchekf.memory import return_freed_memory
 from training.data import EKFDataModule
 from training.module import EKFLearner
 
@@ -12,6 +13,7 @@ __all__ = ["cli_main"]
 
 def cli_main(args: list[str] | None = None, run: bool = True) -> LightningCLI:
     """Build (and by default run) the CLI; ``args`` lets tests drive it."""
+    return_freed_memory()
     return LightningCLI(
         EKFLearner,
         EKFDataModule,

@@ -12,11 +12,13 @@ from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.io import export_params
 from torchekf.report import (
     format_table,
+    map_rmse,
     nis_ratio,
     parameter_entries,
     parameter_values,
     position_rmse,
 )
+from torchekf.slam import EKFSLAM, slam_version
 from torchekf.spec import ConfigError, build_filter
 
 __all__ = ["EKFLearner", "LOSSES"]
@@ -178,9 +180,13 @@ class EKFLearner(L.LightningModule):
 
     @torch.no_grad()
     def evaluate(
-        self, ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor]
+        self,
+        ekf: ExtendedKalmanFilter,
+        data: dict[str, torch.Tensor],
+        true_map: torch.Tensor | None = None,
     ) -> dict[str, float]:
-        """Held-out metrics of ``ekf``: innovation NLL, NIS ratio, position RMSE."""
+        """Held-out metrics of ``ekf``: innovation NLL, NIS ratio, position RMSE, and for
+        EKF-SLAM with the true map known the map RMSE after the last step."""
         batch = {k: v.to(self.device) for k, v in data.items()}
         result = run_filter(ekf, batch)
         out = {
@@ -189,6 +195,8 @@ class EKFLearner(L.LightningModule):
         }
         if "states" in batch:
             out["position_rmse"] = position_rmse(ekf, result, batch["states"])
+        if true_map is not None:
+            out["map_rmse"] = map_rmse(result, true_map)
         return out
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -201,6 +209,11 @@ class EKFLearner(L.LightningModule):
     def on_fit_end(self) -> None:
         dm = getattr(self.trainer, "datamodule", None)
         true_filter = getattr(dm, "true_filter", None)
+        true_map = None
+        if isinstance(self.ekf, EKFSLAM) and true_filter is not None:
+            if not isinstance(true_filter, EKFSLAM):
+                # The simulator's filter knows the map; compare with it mapping too.
+                true_filter, true_map = slam_version(true_filter, self.ekf)
         true_values = parameter_values(true_filter) if true_filter is not None else None
         learned = parameter_values(self.ekf, learnable_only=True)
         self.summary = {"learned": learned, "initial": self.initial_values, "true": true_values}
@@ -208,13 +221,13 @@ class EKFLearner(L.LightningModule):
         lines = ["", format_table(learned, self.initial_values, true_values, units)]
         val = getattr(dm, "val_data", None)
         if val is not None:
-            metrics = self.evaluate(self.ekf, val)
+            metrics = self.evaluate(self.ekf, val, true_map)
             self.summary["held_out"] = metrics
             lines.append(
                 "held-out (learned): " + ", ".join(f"{k}={v:.6g}" for k, v in metrics.items())
             )
             if true_filter is not None:
-                ref = self.evaluate(true_filter.to(self.device), val)
+                ref = self.evaluate(true_filter.to(self.device), val, true_map)
                 self.summary["held_out_true_params"] = ref
                 lines.append(
                     "held-out (true)   : " + ", ".join(f"{k}={v:.6g}" for k, v in ref.items())
