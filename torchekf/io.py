@@ -33,6 +33,17 @@ import torch
 import yaml
 from torch import Tensor
 
+from torchekf.checks import (
+    DataError,
+    ParamsFileError,
+    check_data_arrays,
+    check_data_values,
+    check_filter_inputs,
+    check_tensors_agree,
+    read_npz,
+    read_safetensors,
+    read_yaml,
+)
 from torchekf.filter import ExtendedKalmanFilter, check_dt
 from torchekf.spec import build_filter, filter_spec
 
@@ -73,14 +84,11 @@ def load_data(
         mask is built when absent; NaN measurements are masked out).
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"data file not found: {path}")
     dtype = dtype or torch.get_default_dtype()
-    with np.load(path) as npz:
-        raw = {k: npz[k] for k in npz.files}
+    raw = read_npz(path)
     for key in ("controls", "initial_mean", "initial_cov", "dt"):
         if key not in raw:
-            raise ValueError(f"{path.name} lacks the required array {key!r}; has {sorted(raw)}")
+            raise DataError(f"{path.name} lacks the required array {key!r}; has {sorted(raw)}")
     allowed_prefix = ("meas_", "mask_")
     unknown = [
         k
@@ -89,41 +97,49 @@ def load_data(
         and not k.startswith(allowed_prefix)
     ]
     if unknown:
-        raise ValueError(f"{path.name} has unknown array(s) {unknown}")
+        raise DataError(f"{path.name} has unknown array(s) {unknown}")
+    check_data_arrays(raw, path)
     out: SequenceData = {}
     for key, arr in raw.items():
         if key.startswith("mask_"):
-            if arr.dtype != np.bool_:
-                raise ValueError(f"{key} must be a bool array, got {arr.dtype}")
             out[key] = torch.from_numpy(arr)
         else:
             out[key] = torch.from_numpy(np.asarray(arr, dtype=np.float64)).to(dtype)
-    check_dt(out["dt"])
+    try:
+        check_dt(out["dt"])
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path.name}: {err}") from err
     controls = out["controls"]
     if controls.ndim != 3:
-        raise ValueError(f"controls must have shape (B, T, du), got {tuple(controls.shape)}")
+        raise DataError(
+            f"{path.name}: controls must have shape (B, T, du), got {tuple(controls.shape)}"
+        )
     batch, steps = controls.shape[:2]
     sensors = [k[5:] for k in out if k.startswith("meas_")]
     if not sensors:
-        raise ValueError(f"{path.name} has no meas_<name> array")
+        raise DataError(f"{path.name} has no meas_<name> array")
     for key in [k for k in out if k.startswith("mask_")]:
         if key[5:] not in sensors:
-            raise ValueError(f"{key} has no matching meas_{key[5:]}")
+            raise DataError(f"{path.name}: {key} has no matching meas_{key[5:]}")
     for name in sensors:
         z = out[f"meas_{name}"]
         if z.ndim != 4 or z.shape[:2] != (batch, steps):
-            raise ValueError(
-                f"meas_{name} must have shape (B={batch}, T={steps}, K, m), got {tuple(z.shape)}"
+            raise DataError(
+                f"{path.name}: meas_{name} must have shape (B={batch}, T={steps}, K, m), "
+                f"got {tuple(z.shape)}"
             )
         present = torch.isfinite(z).all(-1)
         mask = out.get(f"mask_{name}")
         if mask is not None and mask.shape != z.shape[:3]:
-            raise ValueError(
-                f"mask_{name} must have shape {tuple(z.shape[:3])}, got {tuple(mask.shape)}"
+            raise DataError(
+                f"{path.name}: mask_{name} must have shape {tuple(z.shape[:3])}, "
+                f"got {tuple(mask.shape)}"
             )
         out[f"mask_{name}"] = present if mask is None else mask & present
+    check_data_values(out, f"{path.name}: ")
     if ekf is not None:
-        ekf.validate_inputs(
+        check_filter_inputs(
+            ekf,
             controls,
             {n: out[f"meas_{n}"] for n in sensors},
             out["initial_mean"],
@@ -131,7 +147,9 @@ def load_data(
             {n: out[f"mask_{n}"] for n in sensors},
         )
     if "states" in out and out["states"].shape[:2] != (batch, steps):
-        raise ValueError(f"states must have shape (B, T, n), got {tuple(out['states'].shape)}")
+        raise DataError(
+            f"{path.name}: states must have shape (B, T, n), got {tuple(out['states'].shape)}"
+        )
     return out
 
 
@@ -193,21 +211,29 @@ def load_params(
         ``(filter, dt)``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"params file not found: {path}")
-    spec = yaml.safe_load(path.read_text())
-    if not isinstance(spec, dict):
-        raise ValueError(f"{path} is not a params YAML mapping")
-    spec = dict(spec)
+    spec = dict(read_yaml(path, "params"))
     spec.pop("info", None)
     if "dt" not in spec:
-        raise ValueError(f"{path} has no 'dt'")
+        raise ParamsFileError(f"{path} has no 'dt' (the step length the params belong to)")
     ekf = build_filter(spec, base_dir=path.parent, dtype=dtype)
     st_path = path.with_suffix(".safetensors")
     if st_path.is_file():
-        from safetensors.torch import load_file
-
-        tensors = load_file(str(st_path))
-        state = {k[len("state.") :]: v for k, v in tensors.items() if k.startswith("state.")}
-        ekf.load_state_dict(state)
+        _load_exact_state(ekf, path, st_path)
     return ekf, check_dt(spec["dt"])
+
+
+def _load_exact_state(ekf: ExtendedKalmanFilter, yaml_path: Path, st_path: Path) -> None:
+    """Load the exact module state of ``st_path`` into ``ekf`` (built from the YAML),
+    refusing a file that is unreadable, does not fit, or disagrees with the YAML."""
+    tensors = read_safetensors(st_path)
+    state = {k[len("state.") :]: v for k, v in tensors.items() if k.startswith("state.")}
+    if not state:
+        raise ParamsFileError(f"{st_path} has no 'state.*' tensors (not a torchekf export)")
+    from_yaml = filter_spec(ekf)
+    try:
+        ekf.load_state_dict(state)
+    except RuntimeError as err:
+        raise ParamsFileError(
+            f"{st_path} does not fit the filter described by {yaml_path.name}: {err}"
+        ) from err
+    check_tensors_agree(from_yaml, filter_spec(ekf), yaml_path, st_path)
