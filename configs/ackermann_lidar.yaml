@@ -16,7 +16,7 @@ trainer:
                              # converged after 2, a converged epoch costs 1 evaluation
   accelerator: cpu
   devices: 1
-  logger: false
+  log_every_n_steps: 1       # one full-batch step per epoch: log every step
   enable_checkpointing: true
   default_root_dir: runs/ackermann_lidar
   num_sanity_val_steps: 0

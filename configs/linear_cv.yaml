@@ -7,7 +7,7 @@ trainer:
   max_epochs: 6
   accelerator: cpu
   devices: 1
-  logger: false
+  log_every_n_steps: 1       # one full-batch step per epoch: log every step
   default_root_dir: runs/linear_cv
   num_sanity_val_steps: 0
 model:

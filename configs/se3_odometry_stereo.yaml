@@ -27,7 +27,7 @@ trainer:
   max_epochs: 4              # one epoch = one full-batch L-BFGS step (up to 50 iterations)
   accelerator: cpu
   devices: 1
-  logger: false
+  log_every_n_steps: 1       # one full-batch step per epoch: log every step
   enable_checkpointing: true
   default_root_dir: runs/se3_odometry_stereo
   num_sanity_val_steps: 0

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
 
+from torchekf.consistency import check_consistency, format_consistency
+from torchekf.exports import FORMATS as EXPORT_FORMATS
+from torchekf.exports import export_files, export_params_staged
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
-from torchekf.io import export_params
+from torchekf.fisher import format_errors
+from torchekf.fisher import standard_errors as fisher_standard_errors
+from torchekf.plots import plot_convergence, plot_filter_run
 from torchekf.report import format_table, nis_ratio, parameter_values, position_rmse
 from torchekf.spec import ConfigError, build_filter
 
@@ -74,6 +80,15 @@ class EKFLearner(L.LightningModule):
         num_threads: torch intra-op threads for the run (None: torch's default). Use 1
             when several jobs share the cores: oversubscribed threads slow the filter's
             many small ops several-fold.
+        export_formats: deployed formats written beside the params at the end of fitting
+            (into ``<export dir>/exports/``): any of ``camera_info``, ``opencv``,
+            ``robot_localization``, ``tum`` (the held-out sequences, filtered).
+        plots: write PNGs at the end of fitting into ``<log dir>/plots/``: parameter
+            convergence per epoch, and trajectory, NIS and innovations on the held-out set.
+        standard_errors: report each learned value's standard error (observed Fisher
+            information on the training data, :mod:`torchekf.fisher`).
+        consistency_level: level of the held-out χ² consistency check run before and
+            after learning (:mod:`torchekf.consistency`).
     """
 
     def __init__(
@@ -84,10 +99,22 @@ class EKFLearner(L.LightningModule):
         export_path: str | None = "learned_params.yaml",
         dtype: str = "float64",
         num_threads: int | None = None,
+        export_formats: list[str] | None = None,
+        plots: bool = True,
+        standard_errors: bool = True,
+        consistency_level: float = 0.95,
     ) -> None:
         super().__init__()
         if num_threads is not None and num_threads < 1:
             raise ConfigError(f"num_threads must be >= 1 or null, got {num_threads}")
+        unknown_formats = [f for f in export_formats or () if f not in EXPORT_FORMATS]
+        if unknown_formats:
+            raise ConfigError(
+                f"model.export_formats has unknown format(s) {unknown_formats}; "
+                f"the formats are {list(EXPORT_FORMATS)}"
+            )
+        if not 0.0 < consistency_level < 1.0:
+            raise ConfigError(f"consistency_level must be in (0, 1), got {consistency_level}")
         if loss not in LOSSES:
             raise ConfigError(f"loss must be one of {LOSSES}, got {loss!r}")
         if dtype not in DTYPES:
@@ -108,8 +135,14 @@ class EKFLearner(L.LightningModule):
             raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
         self.initial_values = parameter_values(self.ekf)
         self.num_threads = num_threads
+        self.export_formats = list(export_formats or [])
+        self.plots = bool(plots)
+        self.standard_errors = bool(standard_errors)
+        self.consistency_level = float(consistency_level)
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
+        # Row 0: the initial values; row e + 1: the values after epoch e.
+        self.history: list[dict[str, float]] = [dict(self.initial_values)]
 
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
@@ -149,8 +182,14 @@ class EKFLearner(L.LightningModule):
                 batch_size=size,
             )
 
+    def _record_epoch(self) -> None:
+        """Append the current values as epoch ``current_epoch``'s row (once)."""
+        if len(self.history) < self.current_epoch + 2:
+            self.history.append(parameter_values(self.ekf))
+
     def on_train_epoch_end(self) -> None:
-        values = parameter_values(self.ekf)
+        self._record_epoch()
+        values = self.history[-1]
         self.log_dict({k: float(v) for k, v in values.items()}, batch_size=1)
         shown = ", ".join(f"{k}={v:.5g}" for k, v in values.items())
         self.print(f"epoch {self.current_epoch}: {shown}")
@@ -188,9 +227,14 @@ class EKFLearner(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # `torchekf export` needs the step length the parameters belong to.
         checkpoint["torchekf_dt"] = self.dt
+        # Checkpoints are written at the end of validation, before on_train_epoch_end:
+        # the epoch's optimizer step is done, so its row of the history is known.
+        self._record_epoch()
+        checkpoint["torchekf_history"] = self.history
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.dt = checkpoint.get("torchekf_dt")
+        self.history = list(checkpoint.get("torchekf_history", self.history))
 
     def on_fit_end(self) -> None:
         dm = getattr(self.trainer, "datamodule", None)
@@ -215,8 +259,51 @@ class EKFLearner(L.LightningModule):
                 if "position_rmse" in metrics:
                     ratio = metrics["position_rmse"] / ref["position_rmse"] - 1
                     lines.append(f"position RMSE, learned vs true parameters: {100 * ratio:+.2f} %")
+        if val is not None:
+            lines += self._consistency(val, true_filter)
+        train = getattr(dm, "train_data", None)
+        if self.standard_errors and train is not None:
+            errors = fisher_standard_errors(self.ekf, _on(train, self.device))
+            self.summary["standard_errors"] = errors.errors
+            self.summary["identifiable"] = errors.identifiable
+            lines += ["", "standard errors (training data):", format_errors(errors)]
+        if self.plots:
+            lines.append(self._plots(val, true_values))
         if self.export_path and self.dt is not None:
             info = {k: v for k, v in self.summary.items() if k.startswith("held_out")}
-            paths = export_params(self.ekf, self.export_path, self.dt, extra=info or None)
+            paths = export_params_staged(self.ekf, self.export_path, self.dt, extra=info or None)
             lines.append(f"exported {paths[0]} and {paths[1]}")
+            if self.export_formats:
+                out_dir = Path(self.export_path).parent / "exports"
+                written = export_files(self.ekf, self.export_formats, out_dir, self.dt, val)
+                lines.append(f"exported {', '.join(self.export_formats)} to {out_dir}/")
+                self.summary["exports"] = [str(p) for p in written]
         self.print("\n".join(lines))
+
+    def _consistency(self, val: dict[str, torch.Tensor], true_filter) -> list[str]:
+        """The held-out χ² check with the initial and the learned values (and the truth)."""
+        val = _on(val, self.device)
+        initial = build_filter(self.hparams.filter, dtype=DTYPES[self.hparams.dtype])
+        lines = [""]
+        filters = [("initial", initial.to(self.device)), ("learned", self.ekf)]
+        if true_filter is not None:
+            filters.append(("true", true_filter.to(self.device)))
+        self.summary["consistency"] = {}
+        for label, ekf in filters:
+            report = check_consistency(ekf, val, self.consistency_level)
+            self.summary["consistency"][label] = report
+            lines.append(format_consistency(report, f"held-out consistency, {label} values"))
+        return lines
+
+    def _plots(self, val: dict[str, torch.Tensor] | None, true_values) -> str:
+        root = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "plots"
+        paths = [plot_convergence(self.history, root / "convergence.png", true_values)]
+        if val is not None:
+            report = self.summary.get("consistency", {}).get("learned")
+            paths += plot_filter_run(self.ekf, _on(val, self.device), root, report=report)
+        self.summary["plots"] = [str(p) for p in paths]
+        return f"plots: {', '.join(p.name for p in paths)} in {root}/"
+
+
+def _on(data: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device) for k, v in data.items()}
