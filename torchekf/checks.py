@@ -75,13 +75,18 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
     """
     if not path.is_file():
         raise FileNotFoundError(f"data file not found: {path}")
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if magic.startswith(b"\x93NUMPY"):
+        raise DataError(f"{path} is a single .npy array, not an npz file of named arrays")
+    if not magic.startswith(b"PK"):
+        raise DataError(
+            f"{path} is not a readable npz file (foreign: it lacks the zip signature of "
+            "np.savez / np.savez_compressed)"
+        )
     try:
         with np.load(path, allow_pickle=False) as npz:
-            if not hasattr(npz, "files"):
-                raise DataError(f"{path} is a single .npy array, not an npz file of named arrays")
             return {k: npz[k] for k in npz.files}
-    except DataError:
-        raise
     except (zipfile.BadZipFile, EOFError, OSError) as err:
         raise DataError(f"{path} is not a readable npz file (truncated or foreign): {err}") from err
     except ValueError as err:

@@ -45,7 +45,7 @@ from torchekf.checks import (
     read_yaml,
 )
 from torchekf.filter import ExtendedKalmanFilter, check_dt
-from torchekf.spec import build_filter, filter_spec
+from torchekf.spec import ConfigError, build_filter, filter_spec
 
 __all__ = ["load_data", "save_data", "export_params", "load_params", "SequenceData"]
 
@@ -215,7 +215,12 @@ def load_params(
     spec.pop("info", None)
     if "dt" not in spec:
         raise ParamsFileError(f"{path} has no 'dt' (the step length the params belong to)")
-    ekf = build_filter(spec, base_dir=path.parent, dtype=dtype)
+    try:
+        ekf = build_filter(spec, base_dir=path.parent, dtype=dtype)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from err
+    except (TypeError, ValueError) as err:
+        raise ParamsFileError(f"{path}: {err}") from err
     st_path = path.with_suffix(".safetensors")
     if st_path.is_file():
         _load_exact_state(ekf, path, st_path)
