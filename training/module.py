@@ -9,6 +9,7 @@ from typing import Any
 import lightning as L
 import torch
 
+from torchekf.checks import check_filter_inputs
 from torchekf.consistency import check_consistency, format_consistency
 from torchekf.exports import FORMATS as EXPORT_FORMATS
 from torchekf.exports import export_files, export_params_staged
@@ -147,6 +148,29 @@ class EKFLearner(L.LightningModule):
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
+
+    def on_fit_start(self) -> None:
+        # Before any work: the data must fit the filter (shapes, dtype, device, values,
+        # model outputs), not fail deep inside the first L-BFGS evaluation.
+        dm = getattr(self.trainer, "datamodule", None)
+        for label in ("train_data", "val_data"):
+            data = getattr(dm, label, None)
+            if data is None:
+                continue
+            data = _on(data, self.device)
+            sensors = [k[5:] for k in data if k.startswith("meas_")]
+            try:
+                check_filter_inputs(
+                    self.ekf,
+                    data["controls"],
+                    {n: data[f"meas_{n}"] for n in sensors},
+                    data["initial_mean"],
+                    data["initial_cov"],
+                    {n: data[f"mask_{n}"] for n in sensors if f"mask_{n}" in data},
+                    float(data["dt"]),
+                )
+            except ValueError as err:
+                raise type(err)(f"{label.replace('_', ' ')}: {err}") from err
 
     def forward(self, batch: dict[str, torch.Tensor]) -> FilterResult:
         return run_filter(self.ekf, batch)
