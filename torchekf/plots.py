@@ -37,9 +37,19 @@ def _figure(width: float = 7.0, height: float = 4.5):
 
 
 def _save(fig, path: str | Path) -> Path:
+    """Save as a 128-colour palette PNG: a third of the size of full colour for these
+    line plots, with no visible difference."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    buffer.seek(0)
+    image = Image.open(buffer).convert("RGB").quantize(colors=128)
     path = Path(path)
     with staged_outputs([path]) as (tmp,):
-        fig.savefig(tmp, format="png")
+        image.save(tmp, format="png", optimize=True)
     return path
 
 
@@ -74,22 +84,47 @@ def plot_trajectory(
     mean, cov = mean.detach().cpu().double(), cov.detach().cpu().double()
     p, _ = world_poses(motion, mean)
     pos_cov = position_covariance(motion, mean, cov)[..., :2, :2]
-    fig = _figure(6.0, 5.0)
-    ax = fig.add_subplot()
-    if states is not None:
-        truth, _ = world_poses(motion, states.detach().cpu().double())
-        ax.plot(truth[:, 0], truth[:, 1], color="0.2", lw=1.5, label="truth")
-    ax.plot(p[:, 0], p[:, 1], color="C0", lw=1.2, label="estimate")
-    every = every or max(1, len(p) // 15)
-    for i, t in enumerate(range(0, len(p), every)):
-        ring = _ellipse(p[t, :2], pos_cov[t])
-        ax.plot(ring[:, 0], ring[:, 1], color="C1", lw=0.8, label="2σ ellipse" if i == 0 else None)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(title)
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
+    truth = None if states is None else world_poses(motion, states.detach().cpu().double())[0]
+    steps = len(p)
+    every = every or max(1, steps // 15)
+    # Right panel: a window of ≈ 10 % of the steps, where the ellipses are visible.
+    width = max(2, steps // 10)
+    window = range(max(0, steps // 2 - width // 2), min(steps, steps // 2 + width // 2 + 1))
+    fig = _figure(10.0, 4.6)
+    full, zoom = fig.subplots(1, 2)
+    for ax, shown, stride in ((full, range(steps), every), (zoom, window, 1)):
+        sl = slice(shown.start, shown.stop)
+        if truth is not None:
+            ax.plot(
+                truth[sl, 0],
+                truth[sl, 1],
+                color="0.2",
+                lw=1.5,
+                marker="." if ax is zoom else None,
+                label="truth",
+            )
+        ax.plot(
+            p[sl, 0],
+            p[sl, 1],
+            color="C0",
+            lw=1.2,
+            marker="." if ax is zoom else None,
+            label="estimate",
+        )
+        for i, t in enumerate(shown[::stride]):
+            ring = _ellipse(p[t, :2], pos_cov[t])
+            ax.plot(
+                ring[:, 0], ring[:, 1], color="C1", lw=0.8, label="2σ ellipse" if i == 0 else None
+            )
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    full.plot(p[sl, 0], p[sl, 1], color="C3", lw=3, alpha=0.5, label="zoomed part")
+    full.set_title(f"{steps} steps, ellipses every {every}", fontsize=9)
+    zoom.set_title(f"zoom: steps {window.start}–{window.stop - 1}, ellipse every step", fontsize=9)
+    full.legend(loc="best", fontsize=8)
+    fig.suptitle(title)
     return _save(fig, path)
 
 
@@ -217,7 +252,8 @@ def plot_convergence(
     fig = _figure(7.5, 4.5)
     ax = fig.add_subplot()
     epochs = list(range(-1, len(history) - 1))
-    keys = [k for k in history[0] if not k.endswith(" (fixed)")]
+    # Values that never move (fixed σ, an unlearned skew) would only clutter the legend.
+    keys = [k for k in history[0] if len({h.get(k) for h in history}) > 1]
     for i, key in enumerate(keys):
         values = torch.tensor([h.get(key, math.nan) for h in history], dtype=torch.float64)
         if true and key in true and true[key] != 0:
