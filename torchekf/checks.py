@@ -28,6 +28,8 @@ import torch
 import yaml
 from torch import Tensor
 
+from torchekf.filter import check_dt
+
 __all__ = [
     "DataError",
     "ParamsFileError",
@@ -128,8 +130,9 @@ def _check_symmetric(name: str, cov: Tensor, where: str) -> None:
             f"sequence {b} has P[{i},{j}] = {cov[b, i, j].item()!r} and "
             f"P[{j},{i}] = {cov[b, j, i].item()!r}"
         )
-    if torch.linalg.cholesky_ex(cov).info.any():
-        b = int(torch.linalg.cholesky_ex(cov).info.nonzero()[0])
+    info = torch.linalg.cholesky_ex(cov).info
+    if info.any():
+        b = int(info.nonzero()[0])
         eig = torch.linalg.eigvalsh(cov[b]).min().item()
         raise DataError(
             f"{where}{name} must be positive definite, but sequence {b} has smallest "
@@ -352,8 +355,6 @@ def check_filter_inputs(
                 f"masks[{name!r}] is on device {m.device} but the filter is on {device}"
             )
     if dt is not None:
-        from torchekf.filter import check_dt
-
         try:
             check_dt(dt)
         except (TypeError, ValueError) as err:

@@ -90,7 +90,7 @@ def innovation_nll(ekf, data: Mapping[str, Tensor], index: slice = slice(None)) 
 def nll_hessian(
     ekf,
     data: Mapping[str, Tensor],
-    chunk: int | None = 64,
+    chunk: int | None = None,
     loss: Callable[..., Tensor] = innovation_nll,
 ) -> tuple[Tensor, list[str]]:
     """H = ∇²L(θ) at the filter's current parameters, θ = its learnable parameters flat.
@@ -98,7 +98,10 @@ def nll_hessian(
     Args:
         ekf: the filter.
         data: a data dict; L sums over all its sequences.
-        chunk: sequences per double back-propagation (memory bound); None = all at once.
+        chunk: sequences per double back-propagation; None (default) = all at once, the
+            fastest (the filter's cost is per-op overhead: on the default scenario, 256
+            sequences at once took 42 s, four chunks of 64 took 184 s); a chunk bounds
+            the memory of the double back-propagation graph.
         loss: ``loss(ekf, data, index) -> scalar`` (default :func:`innovation_nll`).
 
     Returns:
@@ -162,7 +165,7 @@ def _value_jacobian(ekf, step: float = 1e-6) -> tuple[dict[str, float], Tensor]:
 def standard_errors(
     ekf,
     data: Mapping[str, Tensor],
-    chunk: int | None = 64,
+    chunk: int | None = None,
     rtol: float = 1e-9,
 ) -> StandardErrors:
     """Standard errors of every reported value, with identifiability flags.
