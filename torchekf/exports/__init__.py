@@ -21,10 +21,10 @@ from pathlib import Path
 import torch
 
 from torchekf.checks import staged_outputs
-from torchekf.exports.opencv import write_opencv
-from torchekf.exports.robot_localization import write_robot_localization
-from torchekf.exports.ros import write_camera_info
-from torchekf.exports.tum import write_tum
+from torchekf.exports.opencv import opencv_files
+from torchekf.exports.robot_localization import robot_localization_files
+from torchekf.exports.ros import camera_info_files
+from torchekf.exports.tum import tum_files
 
 __all__ = ["FORMATS", "render_files", "export_files", "export_params_staged"]
 
@@ -59,19 +59,19 @@ def render_files(
     files: dict[Path, str] = {}
     for fmt in dict.fromkeys(formats):
         if fmt == "camera_info":
-            files.update(write_camera_info(ekf, out_dir))
+            files.update(camera_info_files(ekf, out_dir))
         elif fmt == "opencv":
-            files.update(write_opencv(ekf, out_dir))
+            files.update(opencv_files(ekf, out_dir))
         elif fmt == "robot_localization":
-            files.update(write_robot_localization(ekf, out_dir, dt))
+            files.update(robot_localization_files(ekf, out_dir, dt))
         else:
             if data is None:
                 raise ValueError("format tum needs data to filter (--input data.npz)")
-            files.update(_tum_files(ekf, out_dir, dt, data, sequences))
+            files.update(_filtered_tum_files(ekf, out_dir, dt, data, sequences))
     return files
 
 
-def _tum_files(ekf, out_dir: Path, dt: float, data, sequences) -> dict[Path, str]:
+def _filtered_tum_files(ekf, out_dir: Path, dt: float, data, sequences) -> dict[Path, str]:
     sensors = [k[5:] for k in data if k.startswith("meas_")]
     batch = data["controls"].shape[0]
     chosen = list(range(batch)) if sequences is None else list(sequences)
@@ -89,7 +89,7 @@ def _tum_files(ekf, out_dir: Path, dt: float, data, sequences) -> dict[Path, str
             return_innovations=False,
         )
     states = data["states"][chosen] if "states" in data else None
-    return write_tum(ekf.motion, result.mean, dt, out_dir, chosen, states)
+    return tum_files(ekf.motion, result.mean, dt, out_dir, chosen, states)
 
 
 def export_files(

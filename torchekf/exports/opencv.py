@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torchekf.exports.cameras import CameraGeometry, camera_geometries
 
-__all__ = ["opencv_text", "write_opencv"]
+__all__ = ["opencv_text", "opencv_files"]
 
 
 def _mat(name: str, rows: list[list[float]]) -> str:
@@ -48,7 +48,7 @@ def opencv_text(camera: CameraGeometry) -> str:
     return text
 
 
-def write_opencv(ekf, out_dir: Path) -> dict[Path, str]:
+def opencv_files(ekf, out_dir: Path) -> dict[Path, str]:
     """``<camera>_opencv.yaml`` of every camera: file path → text (not yet written)."""
     cameras = camera_geometries(ekf)
     if not cameras:

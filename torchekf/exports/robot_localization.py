@@ -56,7 +56,7 @@ __all__ = [
     "DEFAULT_DIAGONAL",
     "process_noise_covariance",
     "sensor_covariances",
-    "write_robot_localization",
+    "robot_localization_files",
 ]
 
 STATE_ORDER = (
@@ -192,7 +192,7 @@ def _picked_positions(matrix, names) -> list[str] | None:
     return axes
 
 
-def write_robot_localization(ekf, out_dir: Path, dt: float, node: str = "ekf_filter_node"):
+def robot_localization_files(ekf, out_dir: Path, dt: float, node: str = "ekf_filter_node"):
     """The two files (path → text, not yet written); see the module docstring."""
     matrix, notes = process_noise_covariance(ekf, dt)
     planar = pose_layout(ekf.motion).kind == "planar"

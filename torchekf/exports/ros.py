@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torchekf.exports.cameras import CameraGeometry, camera_geometries
 
-__all__ = ["camera_info_text", "write_camera_info"]
+__all__ = ["camera_info_text", "camera_info_files"]
 
 
 def _matrix(rows: list[list[float]]) -> str:
@@ -37,7 +37,7 @@ def camera_info_text(camera: CameraGeometry, camera_name: str, right: bool = Fal
     )
 
 
-def write_camera_info(ekf, out_dir: Path) -> dict[Path, str]:
+def camera_info_files(ekf, out_dir: Path) -> dict[Path, str]:
     """camera_info files of every camera of ``ekf``: file path → text (not yet written).
 
     Raises:

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from torchekf.trajectory import world_poses
 
-__all__ = ["tum_text", "write_tum"]
+__all__ = ["tum_text", "tum_files"]
 
 
 def tum_text(motion, states: Tensor, dt: float, what: str = "estimate") -> str:
@@ -32,7 +32,7 @@ def tum_text(motion, states: Tensor, dt: float, what: str = "estimate") -> str:
     return header + "".join(" ".join(repr(v) for v in row) + "\n" for row in rows.tolist())
 
 
-def write_tum(
+def tum_files(
     motion,
     means: Tensor,
     dt: float,
