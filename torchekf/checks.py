@@ -6,8 +6,8 @@ bad values), so ``except ValueError`` still catches them:
 * :class:`DataError` — a data file (npz) or filter inputs: missing / unknown arrays,
   integer or non-numeric arrays, non-finite values, an asymmetric or indefinite
   ``initial_cov``, B = 0 or T = 0, dtype or device different from the filter's.
-* :class:`ParamsFileError` — a params YAML or its safetensors: unreadable, truncated,
-  not a mapping, tensors that disagree with the YAML.
+* :class:`ParamsFileError` — a params YAML or its safetensors (or a config YAML):
+  unreadable, truncated, not a mapping, tensors that disagree with the YAML.
 * :class:`CheckpointError` — a file that is not a readable EKFLearner checkpoint.
 * :class:`ModelOutputError` — a (user) model whose output has the wrong shape.
 
@@ -57,7 +57,7 @@ class DataError(ValueError):
 
 
 class ParamsFileError(ValueError):
-    """A params YAML / safetensors file is unreadable or inconsistent."""
+    """A params YAML / safetensors (or config YAML) file is unreadable or inconsistent."""
 
 
 class CheckpointError(ValueError):
