@@ -195,6 +195,9 @@ case("npz-nan-states", DataError, "states must be finite")(_with("states", (0, 3
 case("npz-states-wrong-B", DataError, "states", "B = 2")(
     lambda t: load_bad(t, states=np.zeros((3, 4, 3)))
 )
+case("npz-states-wrong-n", DataError, "bad.npz", "states must have shape (B=2, T=4, n=3)")(
+    lambda t: load_bad(t, states=np.zeros((2, 4, 2)))
+)
 case("npz-initial-mean-wrong-B", DataError, "initial_mean", "B = 2")(
     lambda t: load_bad(t, initial_mean=np.zeros((1, 3)))
 )

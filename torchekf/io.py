@@ -146,10 +146,13 @@ def load_data(
             out["initial_cov"],
             {n: out[f"mask_{n}"] for n in sensors},
         )
-    if "states" in out and out["states"].shape[:2] != (batch, steps):
-        raise DataError(
-            f"{path.name}: states must have shape (B, T, n), got {tuple(out['states'].shape)}"
-        )
+    if "states" in out:
+        n = ekf.state_dim if ekf is not None else out["initial_mean"].shape[-1]
+        if out["states"].shape != (batch, steps, n):
+            raise DataError(
+                f"{path.name}: states must have shape (B={batch}, T={steps}, n={n}), "
+                f"got {tuple(out['states'].shape)}"
+            )
     return out
 
 
