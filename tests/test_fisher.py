@@ -96,3 +96,15 @@ def test_a_sensor_that_never_measures_is_flagged():
     assert se.errors[live[0]] == pytest.approx(mle[0].item() / math.sqrt(2 * n), rel=1e-6)
     text = format_errors(se)
     assert "NOT IDENTIFIABLE" in text and "near-singular" in text
+
+
+def test_fixed_entries_are_left_out_not_flagged():
+    ekf, data, mle, n = static_problem()
+    ekf.measurement_noise["pos"] = DiagonalCovariance(mle, min_std=0.0, fixed=[1])
+    se = standard_errors(ekf, data)
+    fixed = [k for k in se.values if k.endswith("(fixed)")]
+    assert len(fixed) == 1 and se.errors[fixed[0]] == 0.0
+    assert len(se.raw_names) == 1 and se.converged and math.isfinite(se.condition)
+    (free,) = [k for k in se.values if k.startswith("R.pos.") and k not in fixed]
+    assert se.errors[free] == pytest.approx(mle[0].item() / math.sqrt(2 * n), rel=1e-6)
+    assert "not learned" in format_errors(se)

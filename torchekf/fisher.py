@@ -18,7 +18,8 @@ theirs by the delta method:
 (step 1e-6 in θ; g is smooth — exponentials and affine maps — so the error is ~1e-10
 relative), which keeps this module free of any knowledge of the models.
 
-**Identifiability.** With H = V Λ Vᵀ, directions with λ ≤ ``rtol`` · λ_max (or λ ≤ 0)
+Raw entries that no reported value depends on (σ held by a covariance's ``fixed``) are
+left out of θ. **Identifiability.** With H = V Λ Vᵀ, directions with λ ≤ ``rtol`` · λ_max (or λ ≤ 0)
 are not determined by the data. A value whose gradient row J_i has a component along one
 of them (more than 1e-6 of |J_i|) is flagged *not identifiable* and gets SE = ∞; the
 others use the pseudo-inverse over the determined directions. The condition number
@@ -49,7 +50,8 @@ class StandardErrors:
         errors: name → standard error (0 for values no learnable parameter moves,
             ∞ for values the data cannot identify).
         identifiable: name → False when flagged.
-        raw_names: the learnable parameters' entries, in θ's order.
+        raw_names: the learnable parameters' entries that some reported value depends
+            on, in θ's order (the rows of H).
         eigenvalues: of H, ascending ``(P,)``.
         condition: λ_max / λ_min (∞ if λ_min ≤ 0).
         converged: H is positive definite (θ̂ is a local minimum).
@@ -92,6 +94,7 @@ def nll_hessian(
     data: Mapping[str, Tensor],
     chunk: int | None = None,
     loss: Callable[..., Tensor] = innovation_nll,
+    active: Tensor | None = None,
 ) -> tuple[Tensor, list[str]]:
     """H = ∇²L(θ) at the filter's current parameters, θ = its learnable parameters flat.
 
@@ -103,6 +106,8 @@ def nll_hessian(
             sequences at once took 42 s, four chunks of 64 took 184 s); a chunk bounds
             the memory of the double back-propagation graph.
         loss: ``loss(ekf, data, index) -> scalar`` (default :func:`innovation_nll`).
+        active: bool ``(P,)``: the entries of θ whose rows (and columns) are wanted;
+            the others are left 0 and cost nothing (default: all).
 
     Returns:
         ``(H (P, P), names)`` with one name per entry of θ (``param[i]``).
@@ -122,6 +127,8 @@ def nll_hessian(
         value = loss(_Substituted(ekf, override), data, slice(start, start + step))
         (grad,) = torch.autograd.grad(value, flat, create_graph=True)
         for i in range(flat.numel()):
+            if active is not None and not active[i]:
+                continue
             if not grad[i].requires_grad:
                 continue  # L is linear in θ_i here: that row of H is 0
             (row,) = torch.autograd.grad(grad[i], flat, retain_graph=True, allow_unused=True)
@@ -179,9 +186,14 @@ def standard_errors(
     Returns:
         :class:`StandardErrors`.
     """
-    hess, raw_names = nll_hessian(ekf, data, chunk)
     values, jac = _value_jacobian(ekf)
-    hess = hess.double().cpu()
+    # Raw entries no reported value moves with (σ held by `fixed`) carry no information
+    # to report and would only add zero rows to H: they are left out.
+    active = jac.abs().sum(0) > 0
+    hess, raw_names = nll_hessian(ekf, data, chunk, active=active)
+    hess = hess.double().cpu()[active][:, active]
+    jac = jac[:, active]
+    raw_names = [n for n, a in zip(raw_names, active.tolist()) if a]
     eig, vec = torch.linalg.eigh(hess)
     top = eig.abs().max().clamp_min(1e-300)
     determined = eig > rtol * top
