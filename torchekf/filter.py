@@ -59,6 +59,8 @@ __all__ = [
     "predict",
     "update",
     "ExtendedKalmanFilter",
+    "check_dt",
+    "cholesky_with_jitter",
     "symmetrize",
 ]
 
@@ -68,9 +70,10 @@ def symmetrize(mat: Tensor) -> Tensor:
     return 0.5 * (mat + mat.mT)
 
 
-def _cholesky(mat: Tensor, name: str) -> Tensor:
-    """Cholesky factor; on failure retry with a jitter of 1e-12·trace/d (float64) or
-    1e-6·trace/d (lower precision), which only matters once P has lost definiteness."""
+def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:
+    """Cholesky factor of ``mat`` ``(*B, d, d)``; on failure retry with a jitter of
+    1e-12·trace/d (float64) or 1e-6·trace/d (lower precision), which only matters once
+    P has lost definiteness; ``name`` is the matrix in the error if that fails too."""
     chol, info = torch.linalg.cholesky_ex(mat)
     if bool((info != 0).any()):
         eps = 1e-12 if mat.dtype == torch.float64 else 1e-6
@@ -193,23 +196,18 @@ def update(
             index = index[:, :kept]
             present = torch.gather(present, 1, index)
             measurement = gather_blocks(measurement, index)
-    pred, jac = model.jacobian(mean, index)
-    used = model.valid(mean, index) & present
+    pred, jac, valid = model.predict(mean, index)
+    used = valid & present
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
     z = torch.where(used[..., None], measurement, pred.detach())
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
-    blocks = weight.sum(-1)
-    count = blocks * m
-    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
-    if form == "covariance" or (form == "auto" and innov.shape[1] * m < d):
-        new_delta, new_cov, nis, logdet_s = _covariance_form(cov, jac, innov, weight, noise_chol)
-        logdet_s = logdet_s - (innov.shape[1] - blocks) * logdet_r
-    else:
-        new_delta, new_cov, nis, logdet_s = _information_form(cov, jac, innov, weight, noise_chol)
-        logdet_s = logdet_s + blocks * logdet_r
+    count = weight.sum(-1) * m
+    use_covariance = form == "covariance" or (form == "auto" and innov.shape[1] * m < d)
+    solve = _covariance_form if use_covariance else _information_form
+    new_delta, new_cov, nis, logdet_s = solve(cov, jac, innov, weight, noise_chol)
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
 
@@ -234,11 +232,10 @@ def _information_form(
     unused), weight m_i ``(B, K)``, noise_chol L_R ``(m, m)``.
 
     Returns:
-        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det A (B,))`` — add Σ m_i log det R
-        to the last for log det S.
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
     """
     batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
-    chol_p = _cholesky(cov, "the predicted covariance P")
+    chol_p = cholesky_with_jitter(cov, "the predicted covariance P")
     # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
     eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
     inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
@@ -247,14 +244,15 @@ def _information_form(
     g = white_h.reshape(batch, -1, d) @ chol_p
     eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
     info = symmetrize(eye + g.mT @ g)
-    chol_a = _cholesky(info, "I + GᵀG")
+    chol_a = cholesky_with_jitter(info, "I + GᵀG")
     b = (g.mT @ white_y.reshape(batch, -1, 1))[..., 0]
     c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
     w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
     delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
     nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
     logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, w_t.mT @ w_t, nis, logdet_a
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    return delta, w_t.mT @ w_t, nis, logdet_a + weight.sum(-1) * logdet_r
 
 
 def _covariance_form(
@@ -265,8 +263,8 @@ def _covariance_form(
     Args: as :func:`_information_form`.
 
     Returns:
-        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))`` where S includes R for
-        the unused blocks too — subtract their log det R.
+        ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks
+        (the stacked S also holds R for the unused ones; their log det R is removed).
     """
     batch, k, m = innov.shape
     d = cov.shape[-1]
@@ -275,7 +273,7 @@ def _covariance_form(
     eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
     noise = torch.kron(eye_k, noise_chol @ noise_chol.mT)
     ph = cov @ h.mT
-    chol_s = _cholesky(symmetrize(h @ ph + noise), "the innovation covariance S")
+    chol_s = cholesky_with_jitter(symmetrize(h @ ph + noise), "the innovation covariance S")
     white_y = torch.linalg.solve_triangular(chol_s, y, upper=False)
     # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ
     gain_t = torch.cholesky_solve(ph.mT, chol_s)
@@ -284,7 +282,8 @@ def _covariance_form(
     new_cov = symmetrize(a @ cov @ a.mT + gain_t.mT @ noise @ gain_t)
     nis = white_y.pow(2).sum((-1, -2))
     logdet_s = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, new_cov, nis, logdet_s
+    logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
+    return delta, new_cov, nis, logdet_s - (k - weight.sum(-1)) * logdet_r
 
 
 def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
@@ -356,12 +355,17 @@ def check_dt(dt) -> float:
 class ExtendedKalmanFilter(nn.Module):
     """An EKF over a motion model and named sensors, each with its own noise module.
 
+    Every landmark sensor needs its map here (``landmarks``); with sensors that map their
+    landmarks the filter is :class:`~torchekf.slam.EKFSLAM`.
+
     Args:
         motion: the motion model.
         process_noise: Q, a :class:`~torchekf.noise.Covariance` of the tangent dimension.
         sensors: name → observation model.
         measurement_noise: name → per-block R (same names as ``sensors``).
     """
+
+    maps_landmarks = False
 
     def __init__(
         self,
@@ -383,12 +387,18 @@ class ExtendedKalmanFilter(nn.Module):
                 "must have the same names"
             )
         for name, model in sensors.items():
-            if model.state_space.tangent_dim != d or model.state_space.dim != (
-                motion.state_space.dim
-            ):
+            # Equal spaces, not equal sizes: the update retracts in the filter's space, so
+            # a sensor that assumed another (e.g. no wrapped angle) would be silently wrong.
+            if model.state_space != motion.state_space:
                 raise ValueError(
-                    f"sensor {name!r} reads a state of dimension {model.state_space.dim}, "
-                    f"the motion model's state has dimension {motion.state_space.dim}"
+                    f"sensor {name!r} reads the state space {model.state_space!r}, but the "
+                    f"motion model's state space is {motion.state_space!r}; build the sensor "
+                    "with state_space=<the motion model's state_space>"
+                )
+            if getattr(model, "landmarks", 0) is None and not self.maps_landmarks:
+                raise ValueError(
+                    f"sensor {name!r} has no map (landmarks=None): use torchekf.slam.EKFSLAM "
+                    "to map its landmarks, or give the sensor its landmarks"
                 )
             if measurement_noise[name].dim != model.measurement_dim:
                 raise ValueError(
@@ -491,12 +501,16 @@ class ExtendedKalmanFilter(nn.Module):
         innov_covs: dict[str, list[Tensor]] = {name: [] for name in measurements}
         used: dict[str, list[Tensor]] = {name: [] for name in measurements}
         batch = controls.shape[0]
+        # The filter's sensor order, whatever the order of ``measurements``: sequential
+        # updates of nonlinear sensors do not commute.
+        order = [name for name in self.sensors if name in measurements]
         for t in range(controls.shape[1]):
             mean, cov = predict(mean, cov, self.motion, process_cov, controls[:, t], dt)
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
             count = controls.new_zeros(batch)
-            for name, z in measurements.items():
+            for name in order:
+                z = measurements[name]
                 mask = masks[name][:, t] if name in masks else None
                 res = update(
                     mean,

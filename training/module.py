@@ -17,7 +17,13 @@ from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.fisher import format_errors
 from torchekf.fisher import standard_errors as fisher_standard_errors
 from torchekf.plots import plot_convergence, plot_filter_run
-from torchekf.report import format_table, nis_ratio, parameter_values, position_rmse
+from torchekf.report import (
+    format_table,
+    nis_ratio,
+    parameter_entries,
+    parameter_values,
+    position_rmse,
+)
 from torchekf.spec import ConfigError, build_filter
 
 __all__ = ["EKFLearner", "LOSSES"]
@@ -134,7 +140,7 @@ class EKFLearner(L.LightningModule):
         self.ekf = build_filter(filter, dtype=DTYPES[dtype])
         if not any(p.requires_grad for p in self.ekf.parameters()):
             raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
-        self.initial_values = parameter_values(self.ekf)
+        self.initial_values = parameter_values(self.ekf, learnable_only=True)
         self.num_threads = num_threads
         self.export_formats = list(export_formats or [])
         self.plots = bool(plots)
@@ -209,7 +215,7 @@ class EKFLearner(L.LightningModule):
     def _record_epoch(self) -> None:
         """Append the current values as epoch ``current_epoch``'s row (once)."""
         if len(self.history) < self.current_epoch + 2:
-            self.history.append(parameter_values(self.ekf))
+            self.history.append(parameter_values(self.ekf, learnable_only=True))
 
     def on_train_epoch_end(self) -> None:
         self._record_epoch()
@@ -264,9 +270,10 @@ class EKFLearner(L.LightningModule):
         dm = getattr(self.trainer, "datamodule", None)
         true_filter = getattr(dm, "true_filter", None)
         true_values = parameter_values(true_filter) if true_filter is not None else None
-        learned = parameter_values(self.ekf)
+        learned = parameter_values(self.ekf, learnable_only=True)
         self.summary = {"learned": learned, "initial": self.initial_values, "true": true_values}
-        lines = ["", format_table(learned, self.initial_values, true_values)]
+        units = {k: (unit, rel) for k, (_, unit, rel) in parameter_entries(self.ekf).items()}
+        lines = ["", format_table(learned, self.initial_values, true_values, units)]
         val = getattr(dm, "val_data", None)
         if val is not None:
             metrics = self.evaluate(self.ekf, val)
