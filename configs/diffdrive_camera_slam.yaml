@@ -13,7 +13,7 @@ trainer:
   max_epochs: 8              # one epoch = one full-batch L-BFGS step (up to 20 evaluations)
   accelerator: cpu
   devices: 1
-  logger: false
+  log_every_n_steps: 1       # one full-batch step per epoch: log every step
   enable_checkpointing: true
   default_root_dir: runs/diffdrive_camera_slam
   num_sanity_val_steps: 0

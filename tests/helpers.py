@@ -110,6 +110,8 @@ def pr_other_columns() -> list[int]:
 def quiet_fit(config: Path, tmp_path: Path, *extra: str):
     """``python -m training fit --config config`` into ``tmp_path`` without progress bar or
     model summary, exporting to ``tmp_path/learned.yaml``; ``extra`` are more CLI args.
+    The end-of-fit standard errors (a Hessian: minutes on the larger scenarios) are off
+    unless ``extra`` turns them on (``--model.standard_errors true``).
     Returns the LightningCLI."""
     from training.cli import cli_main
 
@@ -125,6 +127,8 @@ def quiet_fit(config: Path, tmp_path: Path, *extra: str):
         "false",
         "--model.export_path",
         str(tmp_path / "learned.yaml"),
+        "--model.standard_errors",
+        "false",
         *extra,
     ]
     return cli_main(args)

@@ -682,12 +682,13 @@ case("cli-export-two-sources", CommandError, "exactly one of --checkpoint and --
 
 
 def _no_camera_params(t: Path) -> Path:
+    from torchekf.frames import PLANAR_POSE
     from torchekf.models import LinearObservation
 
     ekf = ExtendedKalmanFilter(
         DifferentialDrive(),
         DiagonalCovariance([0.1, 0.1, 0.1]),
-        {"gps": LinearObservation([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])},
+        {"gps": LinearObservation([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], state_space=PLANAR_POSE)},
         {"gps": DiagonalCovariance([0.3, 0.3])},
     )
     return export_params(ekf, t / "gps.yaml", dt=0.1)[0]

@@ -17,6 +17,7 @@ from torchekf.consistency import (
     run_per_sensor,
 )
 from torchekf.filter import ExtendedKalmanFilter
+from torchekf.frames import PLANAR_POSE
 from torchekf.io import export_params, save_data
 from torchekf.models import (
     DifferentialDrive,
@@ -82,7 +83,7 @@ def two_sensor_filter(q_scale: float = 1.0, r_scale: float = 1.0) -> ExtendedKal
         camera_extrinsic(),
         depth_range=(0.2, 12.0),
     )
-    gps = LinearObservation([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    gps = LinearObservation([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], state_space=PLANAR_POSE)
     return ExtendedKalmanFilter(
         DifferentialDrive(),
         DiagonalCovariance([0.03 * q_scale, 0.02 * q_scale, 0.01 * q_scale]),

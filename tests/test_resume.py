@@ -19,7 +19,6 @@ REDUCED = (
     "--data.num_val_sequences", "4",
     "--model.optimizer", "{name: lbfgs, max_iter: 4, history_size: 10}",
     "--model.plots", "false",
-    "--model.standard_errors", "false",
 )  # fmt: skip
 
 

@@ -24,6 +24,7 @@ def fit(tmp_path_factory):
         "--data.num_val_sequences", "8",
         "--trainer.max_epochs", "3",
         "--model.export_formats", "[robot_localization, tum]",
+        "--model.standard_errors", "true",
     )  # fmt: skip
     return root, cli
 

@@ -390,6 +390,8 @@ def _check_model_outputs(ekf, mean: Tensor, control: Tensor, dt: float) -> None:
                 f"{label} must return the next state (B={batch}, n={n}), got {got}"
             )
         for name, model in ekf.sensors.items():
+            if getattr(model, "landmarks", ()) is None:
+                continue  # no map: its landmarks are (SLAM) state slots, not evaluable alone
             k, m = model.num_landmarks, model.measurement_dim
             label = f"sensor {name!r} ({type(model).__name__})"
             try:

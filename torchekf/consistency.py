@@ -13,6 +13,9 @@ sequences. Hence, per sensor,
   Binomial(T', α) (T' = steps with N_t > 0); the test passes when it does not exceed the
   level-quantile of that binomial.
 
+A filter with its own unroll (a subclass that overrides ``forward``, e.g. EKF-SLAM) is
+tested on the NIS its ``forward`` returns, summed over sensors (``NIS[a+b]``).
+
 With ground-truth states, NEES_bt = eᵀP⁻¹e (e = local(x̂, x), d = tangent dimension) is
 χ²(d) per sequence and step, but the errors of one sequence are correlated over time, so
 only the per-step test across sequences is exact: Σ_b NEES_bt ~ χ²(B d). NEES is tested
@@ -304,8 +307,7 @@ def check_consistency(
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
     sensors = [k[5:] for k in data if k.startswith("meas_")]
-    run = run_per_sensor(
-        ekf,
+    args = (
         data["controls"],
         {n: data[f"meas_{n}"] for n in sensors},
         data["initial_mean"],
@@ -313,6 +315,14 @@ def check_consistency(
         float(data["dt"]),
         {n: data[f"mask_{n}"] for n in sensors if f"mask_{n}" in data},
     )
+    if type(ekf).forward is ExtendedKalmanFilter.forward:
+        run = run_per_sensor(ekf, *args)
+    else:
+        # A filter with its own unroll (EKF-SLAM): its summed NIS, one test for all sensors.
+        result = ekf(*args, return_innovations=False)
+        label = "+".join(sensors)
+        run = SensorRun(result.mean, result.cov, {label: result.nis}, {label: result.count})
+        sensors = [label]
     report = ConsistencyReport(level=level)
     for name in sensors:
         if float(run.count[name].sum()) == 0:

@@ -152,7 +152,7 @@ class _Substituted:
 def _value_jacobian(ekf, step: float = 1e-6) -> tuple[dict[str, float], Tensor]:
     """parameter_values(ekf) and its Jacobian w.r.t. θ by central differences."""
     params = _learnable(ekf)
-    values = parameter_values(ekf)
+    values = parameter_values(ekf, learnable_only=True)
     keys = list(values)
     cols = []
     with torch.no_grad():
@@ -161,9 +161,9 @@ def _value_jacobian(ekf, step: float = 1e-6) -> tuple[dict[str, float], Tensor]:
             for i in range(flat.numel()):
                 saved = flat[i].item()
                 flat[i] = saved + step
-                plus = parameter_values(ekf)
+                plus = parameter_values(ekf, learnable_only=True)
                 flat[i] = saved - step
-                minus = parameter_values(ekf)
+                minus = parameter_values(ekf, learnable_only=True)
                 flat[i] = saved
                 cols.append([(plus[k] - minus[k]) / (2 * step) for k in keys])
     return values, torch.tensor(cols, dtype=torch.float64).T

@@ -304,7 +304,7 @@ def plot_filter_run(
             run, to reuse (computed otherwise).
 
     Returns:
-        The three paths.
+        The paths (``innovations.png`` only when the filter keeps its innovations).
     """
     from torchekf.consistency import check_consistency
 
@@ -325,7 +325,7 @@ def plot_filter_run(
     report = report or check_consistency(ekf, data, level)
     states = data["states"][sequence] if "states" in data else None
     names = {n: getattr(ekf.sensors[n], "measurement_names", None) for n in sensors}
-    return [
+    paths = [
         plot_trajectory(
             ekf.motion,
             result.mean[sequence],
@@ -335,11 +335,15 @@ def plot_filter_run(
             title=f"trajectory of sequence {sequence}: estimate vs truth, 2σ ellipses",
         ),
         plot_nis(report, out_dir / "nis.png"),
-        plot_innovations(
-            result.innovations,
-            result.innovation_covs,
-            result.masks,
-            names,
-            out_dir / "innovations.png",
-        ),
     ]
+    if result.innovations:  # a filter with its own unroll (EKF-SLAM) may keep none
+        paths.append(
+            plot_innovations(
+                result.innovations,
+                result.innovation_covs,
+                result.masks,
+                names,
+                out_dir / "innovations.png",
+            )
+        )
+    return paths
