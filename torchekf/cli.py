@@ -183,7 +183,9 @@ def cmd_export(args: argparse.Namespace) -> None:
         raise ValueError(f"{args.checkpoint} does not record dt; pass --dt")
     data = None
     if "tum" in others:
-        dtype = next(ekf.parameters()).dtype
+        dtype = next(
+            (t.dtype for t in ekf.state_dict().values() if t.is_floating_point()), torch.float64
+        )
         data = load_data(args.input, ekf=ekf, dtype=dtype)
     written: list[Path] = []
     if others:
