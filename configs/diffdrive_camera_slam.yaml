@@ -40,11 +40,11 @@ model:
           image_size: [640, 480]
           depth_range: [0.2, 10.0]
         noise: {std: [4.5, 0.5, 0.15], learnable: true}
-    slam: {checkpoint_every: 20}
+    slam: {checkpoint_every: null}   # 64 × 200 fits in 3.5 GB; see benchmarks/RESULTS_slam.md
 data:
   num_val_sequences: 64
   simulation:
-    num_sequences: 128
+    num_sequences: 64
     num_steps: 200
     dt: 0.1
     seed: 0

@@ -26,7 +26,11 @@ def test_float32_thousand_steps_finite(config):
     batch = dict(data)
     for ekf in (true_filter, build_filter(cfg["model"]["filter"], dtype=torch.float32)):
         result = run_filter(ekf, batch)
-        for name in ("mean", "cov", "log_likelihood", "nis"):
+        names = ["mean", "cov", "log_likelihood", "nis"]
+        if getattr(result, "landmarks", None) is not None:  # EKF-SLAM: the map too
+            names += ["landmarks", "landmark_cov", "final_cov"]
+            assert result.landmark_active[:, -1].any()
+        for name in names:
             assert torch.isfinite(getattr(result, name)).all(), name
         assert result.count.sum() > 0
         loss = filter_loss(ekf, result, batch, "innovation_nll")

@@ -1,9 +1,9 @@
 """Rigid transforms between robot and sensor frames, and loading them from a URDF.
 
 Convention: a sensor extrinsic is the 4×4 matrix M with p_sensor = M · p_robot (it maps
-robot-frame points into the sensor frame; Camera-EKF eq. (9)). A URDF stores the other
-direction — the pose of the sensor link in the base link, p_robot = T · p_sensor — so
-M = T⁻¹ = [Rᵀ, −Rᵀt; 0, 1] (Camera-EKF eq. (8) with its lost minus sign restored).
+robot-frame points into the sensor frame). A URDF stores the other direction — the pose
+of the sensor link in the base link, p_robot = T · p_sensor with T = [R, t; 0, 1] — so
+M = T⁻¹ = [Rᵀ, −Rᵀt; 0, 1].
 """
 
 from __future__ import annotations

@@ -9,14 +9,13 @@ units of the focal length):
 
     x_d = x_n (1 + a₁ r² + a₂ r⁴),    r = ‖x_n‖              (Brown–Conrady, OpenCV k₁, k₂)
 
-and the pixel is u = f_x x_d + s y_d + c_x, v = f_y y_d + c_y. The lecture's formula
+and the pixel is u = f_x x_d + s y_d + c_x, v = f_y y_d + c_y. The textbook form
 x = x_d (1 + a₁ r² + a₂ r⁴) with r = ‖x_d‖ is the INVERSE direction (distorted →
 undistorted, what one uses to rectify an image); its coefficients are not those of
 :func:`distort` (the two polynomials are only approximate inverses of each other).
-:func:`undistort` inverts :func:`distort` exactly (Newton's method). The lecture also calls
-(x_d, y_d) "pixel coordinates"; the model is applied to coordinates centred on the
-principal point and scaled by the focal length (normalised coordinates), not to raw
-pixels with the origin in the image corner.
+:func:`undistort` inverts :func:`distort` exactly (Newton's method). The model is applied
+to coordinates centred on the principal point and scaled by the focal length
+(normalised coordinates), not to raw pixels with the origin in the image corner.
 
 The radial map r ↦ r (1 + a₁ r² + a₂ r⁴) is invertible only while it increases,
 1 + 3 a₁ t + 5 a₂ t² > 0 for all t = r² up to the point's; beyond that (strong barrel
@@ -26,15 +25,15 @@ answer there.
 
 Spherical projection
 --------------------
-The lecture's π_s(x) = x/‖x‖ maps a point onto the unit sphere, a 2-DoF direction;
+π_s(x) = x/‖x‖ maps a point onto the unit sphere, a 2-DoF direction;
 :func:`spherical_projection` returns it as (azimuth α, elevation ε) in the convention of
-the lidar models (the lecture's "regular" frame: x forward, y left, z up):
+the lidar models (the "regular" frame: x forward, y left, z up):
 
     π_s = (cos ε cos α, cos ε sin α, sin ε),   α = atan2(y, x) ∈ (−π, π],
     ε = atan2(z, ‖(x, y)‖) ∈ [−π/2, π/2].
 
 For a camera optical-frame point (X right, Y down, Z forward) the regular-frame
-coordinates are (Z, −X, −Y) (the lecture's ₒR_r transposed), so α = atan2(−X, Z) is
+coordinates are (Z, −X, −Y) (the optical-to-regular rotation), so α = atan2(−X, Z) is
 positive to the LEFT (counter-clockwise seen from above; u decreases with α) and
 ε = atan2(−Y, √(X² + Z²)) is positive UP (v decreases with ε); (0, 0) is the optical axis.
 """
@@ -85,8 +84,7 @@ def distort(x_n: Tensor, a1, a2) -> Tensor:
     """UNDISTORTED → DISTORTED normalised coordinates: x_d = x_n (1 + a₁ r² + a₂ r⁴).
 
     r = ‖x_n‖ (the undistorted radius). This is the direction an observation model needs;
-    the lecture's x = x_d (1 + a₁ r² + a₂ r⁴) is the inverse direction (see the module
-    docstring).
+    x = x_d (1 + a₁ r² + a₂ r⁴) is the inverse direction (see the module docstring).
 
     Args:
         x_n: ``(*B, 2)``.

@@ -1,4 +1,4 @@
-"""Differential drive driven by wheel-encoder tick counts (lecture "Encoder").
+"""Differential drive driven by wheel-encoder tick counts.
 
 The control of a step is the pair of tick counts u = (n_L, n_R) counted during that
 step. With wheel diameter D, N ticks per revolution and axle length ℓ:
@@ -10,8 +10,8 @@ step. With wheel diameter D, N ticks per revolution and axle length ℓ:
 and the pose follows the unicycle step of :mod:`torchekf.models.diffdrive` (exact by
 default, Euler on request). τv and τω do not depend on τ, so neither does the step.
 
-The lecture's τv ≈ π d z / 360 is the distance of *one* wheel for 360 ticks per
-revolution; the body moves by the mean of the two wheel distances.
+A wheel with z ticks of 360 per revolution moves π d z / 360; the body moves by the mean
+of the two wheel distances.
 """
 
 from __future__ import annotations

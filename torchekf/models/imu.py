@@ -1,4 +1,4 @@
-"""IMU observation model: gyroscope and accelerometer (lecture "IMU Observation Model").
+"""IMU observation model: gyroscope and accelerometer.
 
 State: a :class:`~torchekf.lie_spaces.ProductSpace` with a rotation ``R``
 (:class:`~torchekf.lie_spaces.SO3Space`, body → world, z-up world), the body angular rate
@@ -8,7 +8,7 @@ quadrotor state of :mod:`torchekf.models.quadrotor` plus the biases,
 
     (p, R, v, omega, b_g, b_a)  — 24 entries, tangent 18.
 
-Extrinsics (lecture): the IMU orientation ``_B R_I`` (IMU → body coordinates) and
+Extrinsics: the IMU orientation ``_B R_I`` (IMU → body coordinates) and
 position ``r = _B p_I`` (lever arm) in the body frame. Measurement (K = 1, m = 6, gyro
 first), in IMU coordinates:
 
@@ -16,9 +16,8 @@ first), in IMU coordinates:
     z_a = _B R_Iᵀ ( Rᵀ(a + g e₃) + α × r + ω × (ω × r) ) + b_a
 
 The accelerometer measures specific force (acceleration minus gravity), so a level IMU
-at rest (R = I, a = 0) reads z_a = (0, 0, +g). The lecture's "a − g Rᵀ e₃" has the
-gravity sign flipped (see ``shared/seeds/README.md``); its body-frame a is our Rᵀ a, and
-its α̂ p_I + ω̂² p_I are the α × r + ω × (ω × r) terms here.
+at rest (R = I, a = 0) reads z_a = (0, 0, +g): a body-frame "a − g Rᵀ e₃" would have the
+gravity sign flipped. The lever-arm terms α × r + ω × (ω × r) are α̂ r + ω̂² r.
 
 Simplification: a state component ``a`` / ``alpha`` is used when the space has one;
 without it that term is ZERO (the quasi-static approximation: for the default quadrotor

@@ -1,9 +1,9 @@
-"""Rigid-body pose dynamics on SE(3) (lecture "Pose Dynamics").
+"""Rigid-body pose dynamics on SE(3): a body twist driven by a body wrench.
 
 State x = (T, ζ) in ``ProductSpace([("T", SE3Space()), ("zeta", ℝ⁶)])`` (18 entries:
 T's ``[R | p]`` row-major, then ζ = (v, ω), the body twist; tangent 12: the SE(3) right
 perturbation ξ = (ρ, φ), then δζ). Control: the body wrench w = (f, τ) (6 entries, force
-then torque, body coordinates). With M = diag(m I, J) the lecture writes
+then torque, body coordinates). With the generalised mass M = diag(m I, J):
 
     Ṫ = T ζ^,        M ζ̇ = ad(ζ)ᵀ M ζ + w,      ad(ζ) = ζ⋏ = [[ω^, v^], [0, ω^]]
 
@@ -13,8 +13,8 @@ then torque, body coordinates). With M = diag(m I, J) the lecture writes
     ad(ζ)ᵀ M ζ = (−m ω × v,  −m v × v − ω × Jω) = (−m ω × v,  −ω × Jω),
 
 i.e. m v̇ = −m ω × v + f = m v × ω + f and J ω̇ = −ω × Jω + τ — exactly the Newton–Euler
-body equations m(v̇ + ω × v) = f, J ω̇ + ω × Jω = τ. The lecture's form is right as
-written, with the TRANSPOSE of the curly hat (ad(ζ) M ζ without it would flip both signs).
+body equations m(v̇ + ω × v) = f, J ω̇ + ω × Jω = τ. It needs the TRANSPOSE of the curly
+hat: ad(ζ) M ζ without it would flip both signs.
 
 Discretisation over a step τ_s (ζ and w held over the step):
 

@@ -1,4 +1,4 @@
-"""Quadrotor dynamics (lecture "Quadrotor Dynamics Model"), world-frame p and v.
+"""Quadrotor dynamics with world-frame position p and velocity v.
 
 State x = (p, R, v, ω) in ``ProductSpace([("p", ℝ³), ("R", SO3Space()), ("v", ℝ³),
 ("omega", ℝ³)])`` (18 entries: p, R row-major, v, ω; tangent 12: δp, δφ, δv, δω) with
@@ -9,8 +9,8 @@ inertia J:
 
     ṗ = v,    v̇ = −g e₃ + (ρ / m) R e₃,    Ṙ = R ω^,    J ω̇ = −ω × Jω + τ.
 
-(The lecture writes v in the body frame, ṗ = R v, m v̇ = −ω × m v + ρ e₃ − m g Rᵀ e₃;
-with v_world = R v_body the two are the same system.)
+(With a body-frame velocity the same system reads ṗ = R v_b,
+m v̇_b = −ω × m v_b + ρ e₃ − m g Rᵀ e₃, since v = R v_b.)
 
 Discretisation over a step τ_s (zero-order hold: R, ω, ρ, τ held at their values at the
 start of the step — explicit, so one step of the analytic Jacobian is exact):
