@@ -24,6 +24,7 @@ model:
     lr: 1.0
     max_iter: 20
     history_size: 20
+    tolerance_change: 1.0e-9   # the per-step NLL moves by less once converged
   export_path: runs/diffdrive_camera_slam/learned_params.yaml
   filter:
     motion: {class: DifferentialDrive, integration: exact}

@@ -312,3 +312,25 @@ def test_num_threads_option(tmp_path):
             "--model.num_threads",
             "0",
         )
+
+
+def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
+    """Full-batch L-BFGS converges in a few epochs on linear_cv; the fit then stops
+    instead of running to max_epochs, and it stops exactly after a no-progress epoch."""
+    cli = quiet_fit(
+        LINEAR_CV,
+        tmp_path,
+        "--data.simulation.num_sequences",
+        "16",
+        "--data.simulation.num_steps",
+        "40",
+        "--data.num_val_sequences",
+        "4",
+        "--trainer.max_epochs",
+        "40",
+    )
+    history = cli.model.history  # row 0: initial values, row e + 1: after epoch e
+    assert 3 <= len(history) < 41
+    last, before = history[-1], history[-2]
+    assert last == pytest.approx(before, rel=1e-5, abs=1e-9)  # the epoch that moved nothing
+    assert history[-3] != before  # ... was the first one: the one before it moved

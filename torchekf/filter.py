@@ -67,7 +67,8 @@ __all__ = [
 
 def symmetrize(mat: Tensor) -> Tensor:
     """(A + Aᵀ)/2 over the last two dimensions. Args: mat ``(*B, d, d)``."""
-    return 0.5 * (mat + mat.mT)
+    # In place on the fresh sum: one (d × d) buffer per call, not two.
+    return (mat + mat.mT).mul_(0.5)
 
 
 def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:

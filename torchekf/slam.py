@@ -195,9 +195,9 @@ def _structured_update(
     delta_r = (white_r.mT @ white_y)[..., 0]
     delta_m = (white_m.mT @ white_y)[..., 0]
     new = (
-        symmetrize(p_rr - white_r.mT @ white_r),
-        p_rm - white_r.mT @ white_m,
-        symmetrize(p_mm - white_m.mT @ white_m),
+        symmetrize(torch.baddbmm(p_rr, white_r.mT, white_r, alpha=-1.0)),
+        torch.baddbmm(p_rm, white_r.mT, white_m, alpha=-1.0),
+        symmetrize(torch.baddbmm(p_mm, white_m.mT, white_m, alpha=-1.0)),
     )
     nis = white_y.pow(2).sum((-1, -2))
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()

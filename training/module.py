@@ -81,8 +81,11 @@ class EKFLearner(L.LightningModule):
     Args:
         filter: the filter spec with the *initial* values (see :mod:`torchekf.spec`).
         loss: one of ``innovation_nll`` (default), ``state_nll``, ``state_mse``.
-        optimizer: ``{name: lbfgs, lr, max_iter, history_size}`` (full-batch L-BFGS with a
-            strong-Wolfe line search, the default) or ``{name: adam, lr}``.
+        optimizer: ``{name: lbfgs, lr, max_iter, history_size, tolerance_grad,
+            tolerance_change}`` (full-batch L-BFGS with a strong-Wolfe line search, the
+            default; the tolerances default to 1e-10 and 1e-14, which reach the exact
+            optimum; a noisier loss such as EKF-SLAM's stops sooner with a larger
+            ``tolerance_change``) or ``{name: adam, lr}``.
         export_path: where the learned params (``.yaml`` + ``.safetensors``) are written
             at the end of fitting; None to skip.
         dtype: ``float64`` (default) or ``float32``.
@@ -130,7 +133,17 @@ class EKFLearner(L.LightningModule):
             raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
         self.optimizer_spec = dict(optimizer or {"name": "lbfgs"})
         name = self.optimizer_spec.get("name", "lbfgs")
-        allowed = {"lbfgs": {"name", "lr", "max_iter", "history_size"}, "adam": {"name", "lr"}}
+        allowed = {
+            "lbfgs": {
+                "name",
+                "lr",
+                "max_iter",
+                "history_size",
+                "tolerance_grad",
+                "tolerance_change",
+            },
+            "adam": {"name", "lr"},
+        }
         if name not in allowed:
             raise ConfigError(f"optimizer.name must be 'lbfgs' or 'adam', got {name!r}")
         unknown = set(self.optimizer_spec) - allowed[name]
@@ -152,6 +165,8 @@ class EKFLearner(L.LightningModule):
         self.summary: dict[str, Any] = {}
         # Row 0: the initial values; row e + 1: the values after epoch e.
         self.history: list[dict[str, float]] = [dict(self.initial_values)]
+        # The learnable parameters at the start of the last epoch (on_train_epoch_start).
+        self._epoch_start: torch.Tensor | None = None
 
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
@@ -214,12 +229,32 @@ class EKFLearner(L.LightningModule):
                 batch_size=size,
             )
 
+    def on_train_epoch_start(self) -> None:
+        """Full-batch L-BFGS: an epoch that left every parameter unchanged (by 1e-6) made
+        no progress — its line searches found no decrease — and so would every later
+        one: the fit has converged and stops instead of spending more epochs."""
+        optimizer = self.optimizers()
+        if not isinstance(getattr(optimizer, "optimizer", optimizer), torch.optim.LBFGS):
+            return
+        now = torch.cat([p.detach().flatten() for p in self.ekf.parameters() if p.requires_grad])
+        if self._epoch_start is not None and self._epoch_start.shape == now.shape:
+            # The raw parameters are dimensionless and O(1) (torchekf.parameters): 1e-6 is
+            # a relative change of 1e-6 of a σ or a focal length, 1e-4 px of a principal
+            # point — far below anything the data determine.
+            if (now - self._epoch_start.to(now)).abs().max().item() <= 1e-6:
+                self.print(f"epoch {self.current_epoch}: converged (no parameter moved)")
+                self.trainer.should_stop = True
+                return
+        self._epoch_start = now.clone()
+
     def _record_epoch(self) -> None:
         """Append the current values as epoch ``current_epoch``'s row (once)."""
         if len(self.history) < self.current_epoch + 2:
             self.history.append(parameter_values(self.ekf, learnable_only=True))
 
     def on_train_epoch_end(self) -> None:
+        if self.trainer.should_stop and len(self.history) == self.current_epoch + 1:
+            return  # stopped at the start of this epoch (converged): no step was taken
         self._record_epoch()
         values = self.history[-1]
         self.log_dict({k: float(v) for k, v in values.items()}, batch_size=1)
@@ -237,8 +272,8 @@ class EKFLearner(L.LightningModule):
             max_iter=int(spec.get("max_iter", 20)),
             history_size=int(spec.get("history_size", 20)),
             line_search_fn="strong_wolfe",
-            tolerance_grad=1e-10,
-            tolerance_change=1e-14,
+            tolerance_grad=float(spec.get("tolerance_grad", 1e-10)),
+            tolerance_change=float(spec.get("tolerance_change", 1e-14)),
         )
 
     @torch.no_grad()
@@ -269,10 +304,12 @@ class EKFLearner(L.LightningModule):
         # the epoch's optimizer step is done, so its row of the history is known.
         self._record_epoch()
         checkpoint["torchekf_history"] = self.history
+        checkpoint["torchekf_epoch_start"] = self._epoch_start
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.dt = checkpoint.get("torchekf_dt")
         self.history = list(checkpoint.get("torchekf_history", self.history))
+        self._epoch_start = checkpoint.get("torchekf_epoch_start")
 
     def on_fit_end(self) -> None:
         dm = getattr(self.trainer, "datamodule", None)
