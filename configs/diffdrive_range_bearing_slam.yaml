@@ -25,6 +25,7 @@ model:
     max_iter: 20
     history_size: 20
     tolerance_change: 1.0e-9   # the per-step NLL moves by less once converged
+  standard_errors_chunk: 16  # the Hessian's double backward through SLAM, 16 sequences at a time
   export_path: runs/diffdrive_range_bearing_slam/learned_params.yaml
   filter:
     motion: {class: DifferentialDrive, integration: exact}

@@ -99,6 +99,8 @@ class EKFLearner(L.LightningModule):
             convergence per epoch, and trajectory, NIS and innovations on the held-out set.
         standard_errors: report each learned value's standard error (observed Fisher
             information on the training data, :mod:`torchekf.fisher`).
+        standard_errors_chunk: sequences per double back-propagation of that Hessian
+            (None: all at once, the fastest; a chunk bounds the memory, e.g. for SLAM).
         consistency_level: level of the held-out χ² consistency check run before and
             after learning (:mod:`torchekf.consistency`).
     """
@@ -114,6 +116,7 @@ class EKFLearner(L.LightningModule):
         export_formats: list[str] | None = None,
         plots: bool = True,
         standard_errors: bool = True,
+        standard_errors_chunk: int | None = None,
         consistency_level: float = 0.95,
     ) -> None:
         super().__init__()
@@ -160,6 +163,11 @@ class EKFLearner(L.LightningModule):
         self.export_formats = list(export_formats or [])
         self.plots = bool(plots)
         self.standard_errors = bool(standard_errors)
+        if standard_errors_chunk is not None and standard_errors_chunk < 1:
+            raise ConfigError(
+                f"standard_errors_chunk must be >= 1 or null, got {standard_errors_chunk}"
+            )
+        self.standard_errors_chunk = standard_errors_chunk
         self.consistency_level = float(consistency_level)
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
@@ -344,7 +352,9 @@ class EKFLearner(L.LightningModule):
             lines += self._consistency(val, true_filter)
         train = getattr(dm, "train_data", None)
         if self.standard_errors and train is not None:
-            errors = fisher_standard_errors(self.ekf, _on(train, self.device))
+            errors = fisher_standard_errors(
+                self.ekf, _on(train, self.device), chunk=self.standard_errors_chunk
+            )
             self.summary["standard_errors"] = errors.errors
             self.summary["identifiable"] = errors.identifiable
             lines += ["", "standard errors (training data):", format_errors(errors)]
