@@ -3,10 +3,10 @@
 The camera SLAM scenario (``configs/diffdrive_camera_slam.yaml``: differential drive +
 pinhole-depth camera, the landmarks unknown to the filter) with N = 20 and 60 landmarks
 in the same 24 m × 24 m area, T = 200 steps, float64, B = 1, 64, 256. Forward+backward
-runs with the config's checkpointed unroll (``slam.checkpoint_every``) and, for
-comparison, without it. Each (N, B, mode) runs in a fresh subprocess so that its peak
-memory is its own. Prints a table and, with --write, stores it in
-benchmarks/RESULTS_slam.md with machine information.
+runs with a checkpointed unroll (``slam.checkpoint_every`` = 20) and without one. Each
+(N, B, mode) runs in a fresh subprocess so that its peak memory is its own. Prints a
+table and, with --write, stores it in benchmarks/RESULTS_slam.md with machine
+information.
 
     python benchmarks/bench_slam.py [--landmarks 20 60] [--batches 1 64 256] [--write]
 """
@@ -23,7 +23,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE.parent / "configs" / "diffdrive_camera_slam.yaml"
-MODES = ("forward", "forward+backward", "forward+backward (no checkpoint)")
+CHECKPOINT_EVERY = 20  # ≈ √T at T = 200 (of the order of the memory-optimal chunk)
+MODES = ("forward", f"forward+backward (checkpoint {CHECKPOINT_EVERY})", "forward+backward")
 
 
 def measure(num: int, batch: int, steps: int, mode: str, repeats: int) -> dict:
@@ -42,8 +43,7 @@ def measure(num: int, batch: int, steps: int, mode: str, repeats: int) -> dict:
     sim["filter"]["sensors"]["camera"]["model"]["landmarks"]["random"]["num"] = num
     spec = config["model"]["filter"]
     spec["sensors"]["camera"]["model"]["num_landmarks"] = num
-    if mode.endswith("(no checkpoint)"):
-        spec["slam"]["checkpoint_every"] = None
+    spec["slam"]["checkpoint_every"] = CHECKPOINT_EVERY if "checkpoint" in mode else None
     data, _ = simulate_from_spec(sim, base_dir=CONFIG.parent)
     slam = build_filter(spec, base_dir=CONFIG.parent)
     args = (
@@ -120,7 +120,8 @@ def main() -> None:
         "`python benchmarks/bench_slam.py --write` — the camera SLAM scenario",
         "(`configs/diffdrive_camera_slam.yaml`, landmarks unknown to the filter) with N",
         f"landmarks, T = {args.steps} steps, float64; best of {args.repeats} runs after a",
-        "warm-up; forward+backward with the config's checkpointed unroll and without it;",
+        "warm-up; forward+backward with a checkpointed unroll (every "
+        f"{CHECKPOINT_EVERY} steps) and without one;",
         "peak RSS of the worker process (data and autograd graph included).",
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from torchekf.chi2 import chi2_quantile
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.noise import Covariance
 
@@ -59,6 +60,7 @@ __all__ = [
     "predict",
     "update",
     "ExtendedKalmanFilter",
+    "block_mahalanobis",
     "check_dt",
     "cholesky_with_jitter",
     "symmetrize",
@@ -129,6 +131,7 @@ class UpdateResult:
         innovation: y_i = local(h(x⁻), z_i) ``(B, K, m)``; 0 where masked.
         innovation_cov: per-block S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)`` (0 where unused) or None.
         used: the mask that was applied ``(B, K)``.
+        gated: blocks measured but rejected by the χ² gate ``(B, K)``.
     """
 
     mean: Tensor
@@ -139,6 +142,7 @@ class UpdateResult:
     innovation: Tensor
     innovation_cov: Tensor | None
     used: Tensor
+    gated: Tensor
 
 
 def update(
@@ -152,10 +156,16 @@ def update(
     return_innovation_cov: bool = True,
     compact: bool = True,
     form: str = "auto",
+    gate_threshold: float | None = None,
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
 
-    See the module docstring for the equations.
+    See the module docstring for the equations. With ``gate_threshold`` γ, a measured
+    block whose squared Mahalanobis distance d_i² = y_iᵀ S_i⁻¹ y_i (S_i = H_i P⁻ H_iᵀ + R,
+    the block's own innovation covariance) exceeds γ is an outlier: it is masked like a
+    missing measurement and reported in ``gated``. The decision is taken on detached
+    values (it is not differentiable; the gradient is that of the update with those
+    blocks left out).
 
     Args:
         mean: x⁻ ``(B, n)``.
@@ -170,6 +180,7 @@ def update(
         form: ``"information"`` (square-root information form), ``"covariance"``
             (Joseph form) or ``"auto"``: covariance when K'·m < d, else information (see
             the module docstring; both give the same result).
+        gate_threshold: γ, e.g. the χ²_m quantile of a gate probability; None: no gate.
 
     Returns:
         :class:`UpdateResult`.
@@ -199,6 +210,13 @@ def update(
             measurement = gather_blocks(measurement, index)
     pred, jac, valid = model.predict(mean, index)
     used = valid & present
+    gated = torch.zeros_like(used)
+    if gate_threshold is not None:
+        r = noise_chol @ noise_chol.mT
+        s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac) + r
+        distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
+        gated = used & (distance > gate_threshold)
+        used = used & ~gated
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
@@ -219,9 +237,31 @@ def update(
     if index is not None:
         innov = _scatter_blocks(innov, index, num_blocks)
         used = _scatter_blocks(used, index, num_blocks)
+        gated = _scatter_blocks(gated, index, num_blocks)
         if innov_cov is not None:
             innov_cov = _scatter_blocks(innov_cov, index, num_blocks)
-    return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used)
+    return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used, gated)
+
+
+@torch.no_grad()
+def block_mahalanobis(
+    s_blocks: Tensor, pred: Tensor, measurement: Tensor, used: Tensor, model: ObservationModel
+) -> Tensor:
+    """d_i² = y_iᵀ S_i⁻¹ y_i per block, y_i = local(h_i, z_i) (detached; 0 where unused).
+
+    Args:
+        s_blocks: the blocks' own innovation covariances S_i ``(B, K, m, m)``.
+        pred: h(x) ``(B, K, m)``. measurement: z ``(B, K, m)``. used: ``(B, K)``.
+        model: the observation model (its residual).
+
+    Returns:
+        ``(B, K)``.
+    """
+    z = torch.where(used[..., None], measurement, pred)
+    y = model.measurement_space.local(pred, z)
+    chol, _ = torch.linalg.cholesky_ex(symmetrize(s_blocks))
+    white = torch.linalg.solve_triangular(chol, y[..., None], upper=False)[..., 0]
+    return torch.where(used, white.pow(2).sum(-1), 0.0)
 
 
 def _information_form(
@@ -301,7 +341,7 @@ def _no_update(mean: Tensor, cov: Tensor, measurement: Tensor, with_cov: bool) -
     innov = mean.new_zeros(batch, k, m)
     innov_cov = mean.new_zeros(batch, k, m, m) if with_cov else None
     used = torch.zeros(batch, k, dtype=torch.bool, device=mean.device)
-    return UpdateResult(mean, cov, zeros, zeros, zeros, innov, innov_cov, used)
+    return UpdateResult(mean, cov, zeros, zeros, zeros, innov, innov_cov, used, used)
 
 
 @dataclass
@@ -317,6 +357,7 @@ class FilterResult:
         innovations: per sensor ``(B, T, K, m)`` (0 where unused).
         innovation_covs: per sensor per-block S ``(B, T, K, m, m)`` (if requested).
         masks: per sensor, where a measurement was used ``(B, T, K)``.
+        gated: per sensor with a gate, the measured blocks it rejected ``(B, T, K)``.
     """
 
     mean: Tensor
@@ -327,6 +368,7 @@ class FilterResult:
     innovations: dict[str, Tensor] = field(default_factory=dict)
     innovation_covs: dict[str, Tensor] = field(default_factory=dict)
     masks: dict[str, Tensor] = field(default_factory=dict)
+    gated: dict[str, Tensor] = field(default_factory=dict)
 
 
 def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
@@ -364,6 +406,9 @@ class ExtendedKalmanFilter(nn.Module):
         process_noise: Q, a :class:`~torchekf.noise.Covariance` of the tangent dimension.
         sensors: name → observation model.
         measurement_noise: name → per-block R (same names as ``sensors``).
+        gates: name → p in (0, 1): a χ² outlier gate for that sensor, rejecting a block
+            whose d² = yᵀS⁻¹y exceeds the χ²_m quantile of p (e.g. 0.999; see
+            :func:`update`).
     """
 
     maps_landmarks = False
@@ -374,6 +419,7 @@ class ExtendedKalmanFilter(nn.Module):
         process_noise: Covariance,
         sensors: Mapping[str, ObservationModel],
         measurement_noise: Mapping[str, Covariance],
+        gates: Mapping[str, float] | None = None,
     ) -> None:
         super().__init__()
         d = motion.state_space.tangent_dim
@@ -410,6 +456,25 @@ class ExtendedKalmanFilter(nn.Module):
         self.process_noise = process_noise
         self.sensors = nn.ModuleDict(dict(sensors))
         self.measurement_noise = nn.ModuleDict(dict(measurement_noise))
+        self.gates: dict[str, float] = {}
+        self.gate_thresholds: dict[str, float] = {}
+        # Training may hold the gates off while the noise is far from right (a gate
+        # judged with a wrong R rejects clean blocks or keeps outliers).
+        self.gating = True
+        for name, p in (gates or {}).items():
+            if name not in sensors:
+                raise ValueError(
+                    f"gates names an unknown sensor {name!r}; sensors: {sorted(sensors)}"
+                )
+            if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < p < 1.0:
+                raise ValueError(f"gates[{name!r}] must be a probability in (0, 1), got {p!r}")
+            self.gates[name] = float(p)
+            dof = sensors[name].measurement_dim
+            self.gate_thresholds[name] = float(chi2_quantile(float(p), dof))
+
+    def active_gates(self) -> dict[str, float]:
+        """Sensor → χ² threshold of the gates in effect (none while ``gating`` is off)."""
+        return self.gate_thresholds if self.gating else {}
 
     @property
     def state_dim(self) -> int:
@@ -501,6 +566,7 @@ class ExtendedKalmanFilter(nn.Module):
         innovations: dict[str, list[Tensor]] = {name: [] for name in measurements}
         innov_covs: dict[str, list[Tensor]] = {name: [] for name in measurements}
         used: dict[str, list[Tensor]] = {name: [] for name in measurements}
+        gated: dict[str, list[Tensor]] = {name: [] for name in measurements}
         batch = controls.shape[0]
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
@@ -522,10 +588,12 @@ class ExtendedKalmanFilter(nn.Module):
                     mask,
                     return_innovation_cov=return_innovations,
                     form=update_form,
+                    gate_threshold=self.active_gates().get(name),
                 )
                 mean, cov = res.mean, res.cov
                 ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
                 used[name].append(res.used)
+                gated[name].append(res.gated)
                 if return_innovations:
                     innovations[name].append(res.innovation)
                     innov_covs[name].append(res.innovation_cov)
@@ -544,4 +612,7 @@ class ExtendedKalmanFilter(nn.Module):
             innovations=stack,
             innovation_covs={n: torch.stack(v, 1) for n, v in innov_covs.items() if v},
             masks={name: torch.stack(v, 1) for name, v in used.items()},
+            gated={
+                name: torch.stack(gated[name], 1) for name in self.active_gates() if name in gated
+            },
         )

@@ -90,8 +90,14 @@ def simulate(
     *,
     generator: torch.Generator,
     rates: Mapping[str, int] | None = None,
+    outliers: Mapping[str, tuple[float, float]] | None = None,
 ) -> dict[str, Tensor]:
     """Simulate ground truth and measurements with the models and noise of ``ekf``.
+
+    With ``outliers`` a fraction f of a sensor's measured blocks are outliers: a jump of
+    s standard deviations in a random direction on top of the noise,
+    z = h(x) ⊕ L_R (η + s u) with u a random unit vector (d² ≈ s² against R alone),
+    drawn from a generator of their own (the rest of the data does not change).
 
     Args:
         ekf: the filter whose models and (true) noise generate the data.
@@ -101,17 +107,28 @@ def simulate(
         dt: τ.
         generator: the random generator.
         rates: sensor name → k: the sensor measures at steps t with t mod k = 0.
+        outliers: sensor name → (fraction f, size s in standard deviations).
 
     Returns:
         A dict in the npz data format: ``controls``, ``states`` (B, T, n),
-        ``initial_mean`` (B, n), ``initial_cov`` (B, d, d), ``dt``, and per sensor
-        ``meas_<name>`` (B, T, K, m) and ``mask_<name>`` (B, T, K).
+        ``initial_mean`` (B, n), ``initial_cov`` (B, d, d), ``dt``, per sensor
+        ``meas_<name>`` (B, T, K, m) and ``mask_<name>`` (B, T, K), and for a sensor with
+        outliers ``outlier_<name>`` (B, T, K), true where a block is one.
     """
     dt = check_dt(dt)
     rates = dict(rates or {})
-    unknown = set(rates) - set(ekf.sensors)
-    if unknown:
-        raise ValueError(f"rates names unknown sensor(s) {sorted(unknown)}")
+    outliers = dict(outliers or {})
+    for label, names in (("rates", rates), ("outliers", outliers)):
+        unknown = set(names) - set(ekf.sensors)
+        if unknown:
+            raise ValueError(f"{label} names unknown sensor(s) {sorted(unknown)}")
+    for name, (fraction, size) in outliers.items():
+        if not (0.0 <= float(fraction) <= 1.0 and float(size) >= 0.0):
+            raise ValueError(
+                f"outliers[{name!r}] needs a fraction in [0, 1] and a size >= 0, "
+                f"got {fraction!r}, {size!r}"
+            )
+    jumps = torch.Generator().manual_seed(generator.initial_seed() + 7919)
     dtype = controls.dtype
     space = ekf.motion.state_space
     batch, steps = controls.shape[:2]
@@ -129,6 +146,7 @@ def simulate(
     states = []
     meas: dict[str, list[Tensor]] = {name: [] for name in ekf.sensors}
     masks: dict[str, list[Tensor]] = {name: [] for name in ekf.sensors}
+    wild: dict[str, list[Tensor]] = {name: [] for name in outliers}
     for t in range(steps):
         state = space.retract(ekf.motion(state, controls[:, t], dt), noise(batch, d) @ chol_q.mT)
         states.append(state)
@@ -139,6 +157,15 @@ def simulate(
             mask = model.visible(state)
             if t % rates.get(name, 1) != 0:
                 mask = torch.zeros_like(mask)
+            if name in outliers:
+                fraction, size = outliers[name]
+                hit = mask & (
+                    torch.rand(mask.shape, generator=jumps, dtype=torch.float64) < fraction
+                )
+                u = torch.randn(batch, k, m, generator=jumps, dtype=torch.float64).to(dtype)
+                jump = float(size) * torch.nn.functional.normalize(u, dim=-1) @ chol_r[name].mT
+                z = torch.where(hit[..., None], model.measurement_space.retract(z, jump), z)
+                wild[name].append(hit)
             meas[name].append(torch.where(mask[..., None], z, torch.full_like(z, math.nan)))
             masks[name].append(mask)
     prior_mean = space.retract(initial_state, noise(batch, d) * initial_std)
@@ -152,6 +179,8 @@ def simulate(
     for name in ekf.sensors:
         out[f"meas_{name}"] = torch.stack(meas[name], 1)
         out[f"mask_{name}"] = torch.stack(masks[name], 1)
+    for name, hits in wild.items():
+        out[f"outlier_{name}"] = torch.stack(hits, 1)
     return out
 
 
@@ -165,6 +194,7 @@ SIMULATION_KEYS = {
     "initial_state",
     "initial_std",
     "rates",
+    "outliers",
 }
 
 
@@ -223,7 +253,8 @@ def simulate_from_spec(
     ``initial_state`` (``{low, high}``: the true initial state is uniform in that box of
     ambient coordinates; or ``{mean, spread}``: x_{−1} = retract(mean, δ) with δ uniform
     in ±spread in the tangent space, see the module docstring), ``initial_std`` (σ₀ of the
-    filter's prior) and optional ``rates``.
+    filter's prior) and optional ``rates`` and ``outliers`` (sensor → ``{fraction,
+    scale}``, see :func:`simulate`).
 
     Args:
         spec: the simulation spec.
@@ -279,7 +310,19 @@ def simulate_from_spec(
             f"takes {ekf.motion.control_dim} controls"
         )
     x0 = _initial_states(init, ekf, batch, gen).to(controls.dtype)
+    outliers = spec.get("outliers") or {}
+    for name, entry in outliers.items():
+        check_keys(
+            entry, f"simulation.outliers.{name}", {"fraction", "scale"}, {"fraction", "scale"}
+        )
     data = simulate(
-        ekf, controls, x0, spec["initial_std"], dt, generator=gen, rates=spec.get("rates")
+        ekf,
+        controls,
+        x0,
+        spec["initial_std"],
+        dt,
+        generator=gen,
+        rates=spec.get("rates"),
+        outliers={n: (e["fraction"], e["scale"]) for n, e in outliers.items()},
     )
     return data, ekf

@@ -62,6 +62,8 @@ from torchekf.filter import (
     ExtendedKalmanFilter,
     FilterResult,
     _check_shape,
+    _scatter_blocks,
+    block_mahalanobis,
     check_dt,
     cholesky_with_jitter,
     symmetrize,
@@ -279,8 +281,9 @@ class EKFSLAM(ExtendedKalmanFilter):
     the cross-covariances, the landmarks).
 
     Args:
-        motion, process_noise, sensors, measurement_noise: as
-            :class:`~torchekf.filter.ExtendedKalmanFilter`.
+        motion, process_noise, sensors, measurement_noise, gates: as
+            :class:`~torchekf.filter.ExtendedKalmanFilter` (a gate compares each block's
+            d² with its own S_i, with the landmark's covariance in it).
         first_estimate_jacobians: evaluate landmark measurement Jacobians at each
             landmark's first estimate.
         checkpoint_every: chunk length of a checkpointed backward pass (None: plain).
@@ -294,11 +297,12 @@ class EKFSLAM(ExtendedKalmanFilter):
         process_noise: Covariance,
         sensors: Mapping[str, ObservationModel],
         measurement_noise: Mapping[str, Covariance],
+        gates: Mapping[str, float] | None = None,
         *,
         first_estimate_jacobians: bool = False,
         checkpoint_every: int | None = None,
     ) -> None:
-        super().__init__(motion, process_noise, sensors, measurement_noise)
+        super().__init__(motion, process_noise, sensors, measurement_noise, gates)
         mapping = [name for name, model in sensors.items() if is_mapping_sensor(model)]
         if not mapping:
             raise ValueError(
@@ -433,6 +437,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         process_cov = self.process_noise.matrix()
         chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
         order = [name for name in self.sensors if name in measurements]
+        gated_names = [name for name in order if name in self.active_gates()]
 
         def step(
             t: int, carry: tuple[Tensor, ...]
@@ -442,6 +447,10 @@ class EKFSLAM(ExtendedKalmanFilter):
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
             count = controls.new_zeros(batch)
+            rejected = {
+                name: torch.zeros_like(measurements[name][:, t, :, 0], dtype=torch.bool)
+                for name in gated_names
+            }
             for name in order:
                 z = measurements[name][:, t]
                 used = schedule["used"][name][:, t]
@@ -451,6 +460,7 @@ class EKFSLAM(ExtendedKalmanFilter):
                         name, mean, lms, first, p, z, used, kept, chols[name]
                     )
                     ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
+                    rejected[name] = terms[3]
                 if name in self.mapping_sensors and schedule["new_kept"][name][t]:
                     p = _grow(p, sizes[t] * w)
                     new = schedule["new"][name][:, t]
@@ -465,17 +475,23 @@ class EKFSLAM(ExtendedKalmanFilter):
                     )
             blocks = _diagonal_blocks(p[2], w)
             blocks = torch.cat((blocks, blocks.new_zeros(batch, n - blocks.shape[1], w, w)), 1)
-            out = (mean, p[0], lms, blocks, ll, nis, count)
+            out = (mean, p[0], lms, blocks, ll, nis, count, *rejected.values())
             return (mean, lms, first, *p), out
 
         carry = (initial_mean, landmarks, landmarks, *cov)
         carry, outs = scan(step, carry, steps, self.checkpoint_every)
-        mean, robot_cov, lms, lm_cov, ll, nis, count = outs
+        mean, robot_cov, lms, lm_cov, ll, nis, count, *rejected = outs
         back = torch.argsort(perm, dim=1)
+        rejected = {
+            name: _permute_blocks(r, back, dim=2) if name in self.mapping_sensors else r
+            for name, r in zip(gated_names, rejected)
+        }
         used = {
             name: _permute_blocks(u, back, dim=2) if name in self.mapping_sensors else u
             for name, u in schedule["used"].items()
         }
+        for name, r in rejected.items():
+            used[name] = used[name] & ~r
         time = torch.arange(steps, device=controls.device)[None, :, None]
         p_rr, p_rm, p_mm = _grow(carry[3:], n * w)
         final = torch.cat((torch.cat((p_rr, p_rm), -1), torch.cat((p_rm.mT, p_mm), -1)), 1)
@@ -491,6 +507,7 @@ class EKFSLAM(ExtendedKalmanFilter):
             nis=nis,
             count=count,
             masks=used,
+            gated=rejected,
             landmarks=_permute_blocks(lms, back, dim=2),
             landmark_cov=_permute_blocks(lm_cov, back, dim=2),
             landmark_active=first_seen[:, None, :] <= time,
@@ -564,11 +581,12 @@ class EKFSLAM(ExtendedKalmanFilter):
         used: Tensor,
         kept: int,
         noise_chol: Tensor,
-    ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
-        """Step 2 for one sensor: its ``kept`` most-used blocks of this step.
+    ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor], tuple[Tensor, ...]]:
+        """Step 2 for one sensor: its ``kept`` most-used blocks of this step (those a
+        gate rejects are left out).
 
         Returns:
-            ``(mean, landmarks, (P_rr, P_rm, P_mm), (log p(y), NIS, count))``.
+            ``(mean, landmarks, (P_rr, P_rm, P_mm), (log p(y), NIS, count, gated (B, K)))``.
         """
         model = self.sensors[name]
         index = _order(used, kept)
@@ -583,6 +601,12 @@ class EKFSLAM(ExtendedKalmanFilter):
         else:
             pred, jac, valid = model.predict(mean, index if model.num_landmarks > 1 else None)
         use = used & valid
+        gated = torch.zeros_like(use)
+        if name in self.active_gates():
+            s_blocks = _block_innovation_cov(cov, jac, jac_m, cols, noise_chol)
+            d2 = block_mahalanobis(s_blocks, pred, z, use, model)
+            gated = use & (d2 > self.active_gates()[name])
+            use = use & ~gated
         weight = use.to(mean.dtype)
         z = torch.where(use[..., None], z, pred.detach())
         innov = model.measurement_space.local(pred, z) * weight[..., None]
@@ -596,7 +620,36 @@ class EKFSLAM(ExtendedKalmanFilter):
         landmarks = torch.cat((landmarks[:, : moved.shape[1]] + moved, rest), 1)
         count = weight.sum(-1) * innov.shape[-1]
         ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
-        return mean, landmarks, cov, (ll, nis, count)
+        gated = _scatter_blocks(gated, index, measurement.shape[1])
+        return mean, landmarks, cov, (ll, nis, count, gated)
+
+
+def _block_innovation_cov(
+    cov: Sequence[Tensor],
+    jac_robot: Tensor,
+    jac_landmark: Tensor | None,
+    cols: Tensor | None,
+    noise_chol: Tensor,
+) -> Tensor:
+    """Each block's own S_i = H_i P H_iᵀ + R, with H_i = [H_r,i, H_m,i] on the robot's
+    and the block's landmark columns, ``(B, K, m, m)`` (arguments as
+    :func:`_structured_update`)."""
+    p_rr, p_rm, p_mm = cov
+    s = jac_robot @ p_rr[:, None] @ jac_robot.mT
+    if jac_landmark is not None:
+        batch, k, _, width = jac_landmark.shape
+        d_r, size = p_rr.shape[-1], p_mm.shape[-1]
+        p_rm_k = torch.gather(p_rm, 2, cols[:, None, :].expand(-1, d_r, -1))
+        p_rm_k = p_rm_k.reshape(batch, d_r, k, width).permute(0, 2, 1, 3)
+        rows = torch.gather(p_mm, 1, cols[..., None].expand(-1, -1, size))
+        own = torch.gather(
+            rows.reshape(batch, k, width, size),
+            3,
+            cols.reshape(batch, k, 1, width).expand(-1, -1, width, -1),
+        )
+        cross = jac_robot @ p_rm_k @ jac_landmark.mT
+        s = s + cross + cross.mT + jac_landmark @ own @ jac_landmark.mT
+    return s + noise_chol @ noise_chol.mT
 
 
 def _diagonal_blocks(p_mm: Tensor, width: int) -> Tensor:

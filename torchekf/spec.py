@@ -223,10 +223,10 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
     )
     if not isinstance(spec["sensors"], dict) or not spec["sensors"]:
         raise ConfigError("filter.sensors must be a non-empty mapping name -> {model, noise}")
-    sensors, noises = {}, {}
+    sensors, noises, gates = {}, {}, {}
     for name, sensor in spec["sensors"].items():
         path = f"filter.sensors.{name}"
-        check_keys(sensor, path, {"model", "noise"}, {"model", "noise"})
+        check_keys(sensor, path, {"model", "noise", "gate"}, {"model", "noise"})
         model = _build_model(
             sensor["model"],
             f"{path}.model",
@@ -237,6 +237,8 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         )
         sensors[name] = model
         noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")
+        if sensor.get("gate") is not None:
+            gates[name] = sensor["gate"]
     options = spec.get("slam")
     if not any(is_mapping_sensor(model) for model in sensors.values()):
         if options is not None:
@@ -244,11 +246,14 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
                 "filter.slam is given but no sensor maps landmarks (a landmark sensor with "
                 "landmarks: null and num_landmarks)"
             )
-        return ExtendedKalmanFilter(motion, process_noise, sensors, noises)
+        try:
+            return ExtendedKalmanFilter(motion, process_noise, sensors, noises, gates)
+        except ValueError as err:
+            raise ConfigError(f"filter: {err}") from err
     options = {} if options is None else options
     check_keys(options, "filter.slam", {"first_estimate_jacobians", "checkpoint_every"})
     try:
-        return EKFSLAM(motion, process_noise, sensors, noises, **options)
+        return EKFSLAM(motion, process_noise, sensors, noises, gates, **options)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"filter: {err}") from err
 
@@ -279,6 +284,8 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
         name: {"model": model.spec(), "noise": _noise_spec(ekf.measurement_noise[name])}
         for name, model in ekf.sensors.items()
     }
+    for name, gate in ekf.gates.items():
+        out["sensors"][name]["gate"] = gate
     if isinstance(ekf, EKFSLAM):
         out["slam"] = {
             "first_estimate_jacobians": ekf.first_estimate_jacobians,

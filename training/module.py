@@ -99,6 +99,11 @@ class EKFLearner(L.LightningModule):
             convergence per epoch, and trajectory, NIS and innovations on the held-out set.
         standard_errors: report each learned value's standard error (observed Fisher
             information on the training data, :mod:`torchekf.fisher`).
+        gate_from_epoch: the sensors' χ² outlier gates (``gate`` in the filter spec) act
+            from this epoch on. A gate judges with the current R: from far-off initial
+            values it rejects clean blocks or keeps outliers, so a first gate-free epoch
+            brings the noise near the (outlier-inflated) optimum, then the gates act and
+            L-BFGS restarts on the changed objective.
         standard_errors_chunk: sequences per double back-propagation of that Hessian
             (None: all at once, the fastest; a chunk bounds the memory, e.g. for SLAM).
         consistency_level: level of the held-out χ² consistency check run before and
@@ -117,6 +122,7 @@ class EKFLearner(L.LightningModule):
         plots: bool = True,
         standard_errors: bool = True,
         standard_errors_chunk: int | None = None,
+        gate_from_epoch: int = 0,
         consistency_level: float = 0.95,
     ) -> None:
         super().__init__()
@@ -168,6 +174,9 @@ class EKFLearner(L.LightningModule):
                 f"standard_errors_chunk must be >= 1 or null, got {standard_errors_chunk}"
             )
         self.standard_errors_chunk = standard_errors_chunk
+        if gate_from_epoch < 0:
+            raise ConfigError(f"gate_from_epoch must be >= 0, got {gate_from_epoch}")
+        self.gate_from_epoch = int(gate_from_epoch)
         self.consistency_level = float(consistency_level)
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
@@ -242,6 +251,11 @@ class EKFLearner(L.LightningModule):
         no progress — its line searches found no decrease — and so would every later
         one: the fit has converged and stops instead of spending more epochs."""
         optimizer = self.optimizers()
+        self.ekf.gating = self.current_epoch >= self.gate_from_epoch
+        if self.ekf.gates and 0 < self.gate_from_epoch == self.current_epoch:
+            # The gates start: a new objective, no curvature or progress carries over.
+            getattr(optimizer, "optimizer", optimizer).state.clear()
+            self._epoch_start = None
         if not isinstance(getattr(optimizer, "optimizer", optimizer), torch.optim.LBFGS):
             return
         now = torch.cat([p.detach().flatten() for p in self.ekf.parameters() if p.requires_grad])
