@@ -103,7 +103,7 @@ def check_data_arrays(raw: Mapping[str, np.ndarray], path: Path) -> None:
     floats belong are usually a bug in the writer.
     """
     for key, arr in raw.items():
-        if key.startswith("mask_"):
+        if key.startswith(("mask_", "outlier_")):
             if arr.dtype != np.bool_:
                 raise DataError(f"{path.name}: {key} must be a bool array, got {arr.dtype}")
         elif arr.dtype.kind != "f":

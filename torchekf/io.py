@@ -8,6 +8,7 @@ key                 shape               meaning
 ``controls``        (B, T, du)          u_t, applied in the prediction to step t
 ``meas_<name>``     (B, T, K, m)        sensor ``<name>``: K blocks (landmarks) of m
 ``mask_<name>``     (B, T, K) bool      optional; true where measured (NaN = missing)
+``outlier_<name>``  (B, T, K) bool      optional truth: the simulator's injected outliers
 ``initial_mean``    (B, n)              belief at step −1
 ``initial_cov``     (B, n, n)           belief covariance at step −1
 ``dt``              ()                  step length in seconds
@@ -103,7 +104,7 @@ def load_data(
     for key in ("controls", "initial_mean", "initial_cov", "dt"):
         if key not in raw:
             raise DataError(f"{path.name} lacks the required array {key!r}; has {sorted(raw)}")
-    allowed_prefix = ("meas_", "mask_")
+    allowed_prefix = ("meas_", "mask_", "outlier_")
     unknown = [
         k
         for k in raw
@@ -115,7 +116,7 @@ def load_data(
     check_data_arrays(raw, path)
     out: SequenceData = {}
     for key, arr in raw.items():
-        if key.startswith("mask_"):
+        if key.startswith(("mask_", "outlier_")):
             out[key] = torch.from_numpy(arr)
         else:
             out[key] = torch.from_numpy(np.asarray(arr, dtype=np.float64)).to(dtype)
@@ -132,9 +133,15 @@ def load_data(
     sensors = [k[5:] for k in out if k.startswith("meas_")]
     if not sensors:
         raise DataError(f"{path.name} has no meas_<name> array")
-    for key in [k for k in out if k.startswith("mask_")]:
-        if key[5:] not in sensors:
-            raise DataError(f"{path.name}: {key} has no matching meas_{key[5:]}")
+    for key in [k for k in out if k.startswith(("mask_", "outlier_"))]:
+        name = key.split("_", 1)[1]
+        if name not in sensors:
+            raise DataError(f"{path.name}: {key} has no matching meas_{name}")
+        if out[key].shape != out[f"meas_{name}"].shape[:3]:
+            raise DataError(
+                f"{path.name}: {key} must have shape {tuple(out[f'meas_{name}'].shape[:3])} "
+                f"(B, T, K), got {tuple(out[key].shape)}"
+            )
     for name in sensors:
         z = out[f"meas_{name}"]
         if z.ndim != 4 or z.shape[:2] != (batch, steps):

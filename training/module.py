@@ -317,6 +317,10 @@ class EKFLearner(L.LightningModule):
             out["position_rmse"] = position_rmse(ekf, result, batch["states"])
         if true_map is not None:
             out["map_rmse"] = map_rmse(result, true_map)
+        for name, gated in result.gated.items():
+            # The share of the measured blocks that the χ² gate rejected.
+            measured = gated | result.masks[name]
+            out[f"gated_{name}"] = (gated.sum() / measured.sum().clamp_min(1)).item()
         return out
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
