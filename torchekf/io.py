@@ -133,6 +133,13 @@ def load_data(
     sensors = [k[5:] for k in out if k.startswith("meas_")]
     if not sensors:
         raise DataError(f"{path.name} has no meas_<name> array")
+    for name in sensors:
+        z = out[f"meas_{name}"]
+        if z.ndim != 4 or z.shape[:2] != (batch, steps):
+            raise DataError(
+                f"{path.name}: meas_{name} must have shape (B={batch}, T={steps}, K, m), "
+                f"got {tuple(z.shape)}"
+            )
     for key in [k for k in out if k.startswith(("mask_", "outlier_"))]:
         name = key.split("_", 1)[1]
         if name not in sensors:
@@ -143,19 +150,8 @@ def load_data(
                 f"(B, T, K), got {tuple(out[key].shape)}"
             )
     for name in sensors:
-        z = out[f"meas_{name}"]
-        if z.ndim != 4 or z.shape[:2] != (batch, steps):
-            raise DataError(
-                f"{path.name}: meas_{name} must have shape (B={batch}, T={steps}, K, m), "
-                f"got {tuple(z.shape)}"
-            )
-        present = torch.isfinite(z).all(-1)
+        present = torch.isfinite(out[f"meas_{name}"]).all(-1)
         mask = out.get(f"mask_{name}")
-        if mask is not None and mask.shape != z.shape[:3]:
-            raise DataError(
-                f"{path.name}: mask_{name} must have shape {tuple(z.shape[:3])}, "
-                f"got {tuple(mask.shape)}"
-            )
         out[f"mask_{name}"] = present if mask is None else mask & present
     check_data_values(out, f"{path.name}: ")
     if ekf is not None:

@@ -460,7 +460,8 @@ class EKFSLAM(ExtendedKalmanFilter):
                         name, mean, lms, first, p, z, used, kept, chols[name]
                     )
                     ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
-                    rejected[name] = terms[3]
+                    if name in rejected:
+                        rejected[name] = terms[3]
                 if name in self.mapping_sensors and schedule["new_kept"][name][t]:
                     p = _grow(p, sizes[t] * w)
                     new = schedule["new"][name][:, t]
