@@ -1,11 +1,15 @@
 """Benchmark: forward filtering and a forward+backward training step of the EKF.
 
 Camera scenario (differential drive + pinhole-depth camera), T = 200 steps, 20 random
-landmarks, float64, batch sizes B = 1, 256, 4096. Each (B, mode) runs in a fresh
-subprocess so that its peak memory is its own. Prints a table and, with --write,
-stores it in benchmarks/RESULTS.md together with machine information.
+landmarks, float64, batch sizes B = 1, 256, 4096; modes: forward (no autograd),
+forward+backward, and forward+backward with the checkpointed unroll (``checkpoint_every``
+= c, default 20 ≈ √T). A last row trains one long sequence batch (B = 64, T = 10 000,
+checkpointed every 100 steps). Each (B, T, mode) runs in a fresh subprocess so that its
+peak memory is its own. Prints a table and, with --write, stores it in
+benchmarks/RESULTS.md together with machine information.
 
-    python benchmarks/bench_filter.py [--batches 1 256 4096] [--steps 200] [--write]
+    python benchmarks/bench_filter.py [--batches 1 256 4096] [--steps 200]
+        [--checkpoint-every 20] [--long 64 10000 100] [--write]
 """
 
 from __future__ import annotations
@@ -29,16 +33,18 @@ def rss_mib() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def measure(batch: int, steps: int, mode: str, repeats: int) -> dict:
+def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) -> dict:
     import torch
 
     from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
     from torchekf.filter import ExtendedKalmanFilter
+    from torchekf.memory import return_freed_memory
     from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
     from torchekf.noise import DiagonalCovariance
     from torchekf.sim import simulate, smooth_controls
     from torchekf.spec import random_landmarks
 
+    return_freed_memory()  # peak RSS then follows the tensors alive (torchekf.memory)
     torch.set_default_dtype(torch.float64)
     cam = PinholeDepthCamera(
         random_landmarks(20, [-8.0, -8.0, 0.0], [8.0, 8.0, 2.0], seed=1),
@@ -51,6 +57,7 @@ def measure(batch: int, steps: int, mode: str, repeats: int) -> dict:
         DiagonalCovariance([0.02, 0.02, 0.01]),
         {"camera": cam},
         {"camera": DiagonalCovariance([1.5, 1.5, 0.05])},
+        checkpoint_every=every if mode == "checkpointed" else None,
     )
     gen = torch.Generator().manual_seed(0)
     controls = smooth_controls(batch, steps, 0.1, [1.0, 0.2], [0.3, 0.3], generator=gen)
@@ -85,7 +92,9 @@ def measure(batch: int, steps: int, mode: str, repeats: int) -> dict:
     best = min(times)
     return {
         "batch": batch,
-        "mode": mode,
+        "steps": steps,
+        "mode": "forward+backward, checkpointed" if mode == "checkpointed" else mode,
+        "checkpoint_every": every if mode == "checkpointed" else None,
         "seconds": best,
         "steps_per_second": batch * steps / best,
         "peak_rss_mib": peak,
@@ -115,67 +124,69 @@ def machine_info() -> dict:
     }
 
 
+def run_worker(batch: int, steps: int, mode: str, repeats: int, every: int) -> dict:
+    command = [sys.executable, __file__, "--worker", str(batch), str(steps), mode]
+    command += ["--repeats", str(repeats), "--checkpoint-every", str(every)]
+    out = subprocess.run(command, capture_output=True, text=True, check=True)
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    print(
+        f"B={batch:5d} T={steps:5d} {row['mode']:31s} {row['seconds']:8.3f} s  "
+        f"{row['steps_per_second']:10.0f} traj-steps/s  "
+        f"peak RSS {row['peak_rss_mib']:7.0f} MiB",
+        flush=True,
+    )
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 256, 4096])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--checkpoint-every", type=int, default=20)
+    parser.add_argument(
+        "--long", type=int, nargs=3, default=[64, 10000, 100], metavar=("B", "T", "C")
+    )
     parser.add_argument("--write", action="store_true", help="write benchmarks/RESULTS.md")
-    parser.add_argument("--worker", nargs=2, metavar=("BATCH", "MODE"), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", nargs=3, metavar=("B", "T", "MODE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        repeats = args.repeats if int(args.worker[0]) < 4096 else 1
-        print(json.dumps(measure(int(args.worker[0]), args.steps, args.worker[1], repeats)))
+        batch, steps, mode = int(args.worker[0]), int(args.worker[1]), args.worker[2]
+        repeats = args.repeats if batch * steps < 4096 * 200 else 1
+        print(json.dumps(measure(batch, steps, mode, repeats, args.checkpoint_every)))
         return
     rows = []
     for batch in args.batches:
-        for mode in ("forward", "forward+backward"):
-            out = subprocess.run(
-                [
-                    sys.executable,
-                    __file__,
-                    "--worker",
-                    str(batch),
-                    mode,
-                    "--steps",
-                    str(args.steps),
-                    "--repeats",
-                    str(args.repeats),
-                ],
-                capture_output=True,
-                text=True,
-                check=True,
-            )
-            row = json.loads(out.stdout.strip().splitlines()[-1])
-            rows.append(row)
-            print(
-                f"B={batch:5d} {mode:17s} {row['seconds']:8.3f} s  "
-                f"{row['steps_per_second']:10.0f} traj-steps/s  "
-                f"peak RSS {row['peak_rss_mib']:7.0f} MiB"
-            )
+        for mode in ("forward", "forward+backward", "checkpointed"):
+            rows.append(run_worker(batch, args.steps, mode, args.repeats, args.checkpoint_every))
+    long_batch, long_steps, long_every = args.long
+    rows.append(run_worker(long_batch, long_steps, "checkpointed", 1, long_every))
     info = machine_info()
     lines = [
         "# Benchmark results",
         "",
         "`python benchmarks/bench_filter.py --write` — camera scenario (differential drive +",
-        f"pinhole-depth camera), T = {args.steps} steps, 20 landmarks, float64; best of",
-        f"{args.repeats} runs (1 run at B = 4096) after a warm-up; peak RSS of the worker",
-        "process (data and autograd graph included).",
+        "pinhole-depth camera), 20 landmarks, float64; best of",
+        f"{args.repeats} runs (1 run at B·T ≥ 4096 · 200) after a warm-up; peak RSS of the",
+        "worker process (data and autograd graph included). c = the checkpointed unroll's",
+        "chunk length (`checkpoint_every`).",
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
         f"({info['threads']} threads), Python {info['python']}.",
         "",
-        "| B | mode | time (s) | trajectory-steps / s | µs per trajectory-step | peak RSS (MiB) |",
-        "|---:|---|---:|---:|---:|---:|",
+        "| B | T | mode | c | time (s) | trajectory-steps / s | µs per trajectory-step "
+        "| peak RSS (MiB) |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         per = 1e6 / r["steps_per_second"]
+        every = r["checkpoint_every"] or "–"
         lines.append(
-            f"| {r['batch']} | {r['mode']} | {r['seconds']:.3f} | {r['steps_per_second']:.0f} | "
-            f"{per:.1f} | {r['peak_rss_mib']:.0f} |"
+            f"| {r['batch']} | {r['steps']} | {r['mode']} | {every} | {r['seconds']:.3f} | "
+            f"{r['steps_per_second']:.0f} | {per:.1f} | {r['peak_rss_mib']:.0f} |"
         )
     lines.append("")
-    lines.append(f"Mean landmarks in view per step: {rows[-1]['visible_per_step']:.2f}.")
+    lines.append(f"Mean landmarks in view per step: {rows[-2]['visible_per_step']:.2f}.")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:

@@ -3,7 +3,7 @@
 The camera SLAM scenario (``configs/diffdrive_camera_slam.yaml``: differential drive +
 pinhole-depth camera, the landmarks unknown to the filter) with N = 20 and 60 landmarks
 in the same 24 m × 24 m area, T = 200 steps, float64, B = 1, 64, 256. Forward+backward
-runs with a checkpointed unroll (``slam.checkpoint_every`` = 20) and without one. Each
+runs with a checkpointed unroll (``checkpoint_every`` = 20) and without one. Each
 (N, B, mode) runs in a fresh subprocess so that its peak memory is its own. Prints a
 table and, with --write, stores it in benchmarks/RESULTS_slam.md with machine
 information.
@@ -43,7 +43,7 @@ def measure(num: int, batch: int, steps: int, mode: str, repeats: int) -> dict:
     sim["filter"]["sensors"]["camera"]["model"]["landmarks"]["random"]["num"] = num
     spec = config["model"]["filter"]
     spec["sensors"]["camera"]["model"]["num_landmarks"] = num
-    spec["slam"]["checkpoint_every"] = CHECKPOINT_EVERY if "checkpoint" in mode else None
+    spec["checkpoint_every"] = CHECKPOINT_EVERY if "checkpoint" in mode else None
     data, _ = simulate_from_spec(sim, base_dir=CONFIG.parent)
     slam = build_filter(spec, base_dir=CONFIG.parent)
     args = (

@@ -25,7 +25,7 @@ model:
     max_iter: 20
     history_size: 20
     tolerance_change: 1.0e-9   # the per-step NLL moves by less once converged
-  standard_errors_chunk: 16  # the Hessian's double backward through SLAM, 16 sequences at a time
+  standard_errors_chunk: 32  # the Hessian's double backward through SLAM, 32 sequences at a time (≈ 3 GB)
   export_path: runs/diffdrive_range_bearing_slam/learned_params.yaml
   filter:
     motion: {class: DifferentialDrive, integration: exact}
@@ -39,7 +39,7 @@ model:
           max_range: 8.0
           min_range: 0.3
         noise: {std: [0.15, 0.006666666666666667], learnable: true}
-    slam: {checkpoint_every: 20}
+    checkpoint_every: 20
 data:
   num_val_sequences: 64
   simulation:

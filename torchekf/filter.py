@@ -53,6 +53,7 @@ from torch import Tensor, nn
 from torchekf.chi2 import chi2_quantile
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.noise import Covariance
+from torchekf.unroll import scan
 
 __all__ = [
     "UpdateResult",
@@ -409,6 +410,11 @@ class ExtendedKalmanFilter(nn.Module):
         gates: name → p in (0, 1): a χ² outlier gate for that sensor, rejecting a block
             whose d² = yᵀS⁻¹y exceeds the χ²_m quantile of p (e.g. 0.999; see
             :func:`update`).
+        checkpoint_every: c ≥ 1 runs the unroll in chunks of c steps with a checkpointed
+            backward pass (:func:`torchekf.unroll.scan`): the same values and gradients,
+            peak memory of T/c carries plus one chunk instead of all T steps'
+            intermediates, for about one more forward pass of compute. None (default):
+            a plain unroll.
     """
 
     maps_landmarks = False
@@ -420,8 +426,15 @@ class ExtendedKalmanFilter(nn.Module):
         sensors: Mapping[str, ObservationModel],
         measurement_noise: Mapping[str, Covariance],
         gates: Mapping[str, float] | None = None,
+        *,
+        checkpoint_every: int | None = None,
     ) -> None:
         super().__init__()
+        if checkpoint_every is not None and (
+            isinstance(checkpoint_every, bool) or int(checkpoint_every) < 1
+        ):
+            raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
+        self.checkpoint_every = None if checkpoint_every is None else int(checkpoint_every)
         d = motion.state_space.tangent_dim
         if process_noise.dim != d:
             raise ValueError(
@@ -561,58 +574,55 @@ class ExtendedKalmanFilter(nn.Module):
         masks = masks or {}
         process_cov = self.process_noise.matrix()
         chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
-        mean, cov = initial_mean, initial_cov
-        means, covs, lls, niss, counts = [], [], [], [], []
-        innovations: dict[str, list[Tensor]] = {name: [] for name in measurements}
-        innov_covs: dict[str, list[Tensor]] = {name: [] for name in measurements}
-        used: dict[str, list[Tensor]] = {name: [] for name in measurements}
-        gated: dict[str, list[Tensor]] = {name: [] for name in measurements}
         batch = controls.shape[0]
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
         order = [name for name in self.sensors if name in measurements]
-        for t in range(controls.shape[1]):
-            mean, cov = predict(mean, cov, self.motion, process_cov, controls[:, t], dt)
+        gated_names = [name for name in order if name in self.active_gates()]
+        saved = order if return_innovations else []
+
+        def step(t: int, carry: tuple[Tensor, ...]) -> tuple[tuple[Tensor, ...], tuple]:
+            mean, cov = predict(*carry, self.motion, process_cov, controls[:, t], dt)
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
             count = controls.new_zeros(batch)
+            used, gated, innovations, innov_covs = [], [], [], []
             for name in order:
-                z = measurements[name]
-                mask = masks[name][:, t] if name in masks else None
                 res = update(
                     mean,
                     cov,
                     self.sensors[name],
                     chols[name],
-                    z[:, t],
-                    mask,
+                    measurements[name][:, t],
+                    masks[name][:, t] if name in masks else None,
                     return_innovation_cov=return_innovations,
                     form=update_form,
                     gate_threshold=self.active_gates().get(name),
                 )
                 mean, cov = res.mean, res.cov
                 ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
-                used[name].append(res.used)
-                gated[name].append(res.gated)
+                used.append(res.used)
+                if name in gated_names:
+                    gated.append(res.gated)
                 if return_innovations:
-                    innovations[name].append(res.innovation)
-                    innov_covs[name].append(res.innovation_cov)
-            means.append(mean)
-            covs.append(cov)
-            lls.append(ll)
-            niss.append(nis)
-            counts.append(count)
-        stack = {name: torch.stack(v, 1) for name, v in innovations.items() if v}
+                    innovations.append(res.innovation)
+                    innov_covs.append(res.innovation_cov)
+            out = (mean, cov, ll, nis, count, *used, *gated, *innovations, *innov_covs)
+            return (mean, cov), out
+
+        _, outs = scan(step, (initial_mean, initial_cov), controls.shape[1], self.checkpoint_every)
+        mean, cov, ll, nis, count, *rest = outs
+        used, rest = rest[: len(order)], rest[len(order) :]
+        gated, rest = rest[: len(gated_names)], rest[len(gated_names) :]
+        innovations, innov_covs = rest[: len(saved)], rest[len(saved) :]
         return FilterResult(
-            mean=torch.stack(means, 1),
-            cov=torch.stack(covs, 1),
-            log_likelihood=torch.stack(lls, 1),
-            nis=torch.stack(niss, 1),
-            count=torch.stack(counts, 1),
-            innovations=stack,
-            innovation_covs={n: torch.stack(v, 1) for n, v in innov_covs.items() if v},
-            masks={name: torch.stack(v, 1) for name, v in used.items()},
-            gated={
-                name: torch.stack(gated[name], 1) for name in self.active_gates() if name in gated
-            },
+            mean=mean,
+            cov=cov,
+            log_likelihood=ll,
+            nis=nis,
+            count=count,
+            innovations=dict(zip(saved, innovations)),
+            innovation_covs=dict(zip(saved, innov_covs)),
+            masks=dict(zip(order, used)),
+            gated=dict(zip(gated_names, gated)),
         )

@@ -284,9 +284,10 @@ class EKFSLAM(ExtendedKalmanFilter):
         motion, process_noise, sensors, measurement_noise, gates: as
             :class:`~torchekf.filter.ExtendedKalmanFilter` (a gate compares each block's
             d² with its own S_i, with the landmark's covariance in it).
+        checkpoint_every: as :class:`~torchekf.filter.ExtendedKalmanFilter`; here the
+            carry is the joint covariance's blocks.
         first_estimate_jacobians: evaluate landmark measurement Jacobians at each
             landmark's first estimate.
-        checkpoint_every: chunk length of a checkpointed backward pass (None: plain).
     """
 
     maps_landmarks = True
@@ -299,10 +300,17 @@ class EKFSLAM(ExtendedKalmanFilter):
         measurement_noise: Mapping[str, Covariance],
         gates: Mapping[str, float] | None = None,
         *,
-        first_estimate_jacobians: bool = False,
         checkpoint_every: int | None = None,
+        first_estimate_jacobians: bool = False,
     ) -> None:
-        super().__init__(motion, process_noise, sensors, measurement_noise, gates)
+        super().__init__(
+            motion,
+            process_noise,
+            sensors,
+            measurement_noise,
+            gates,
+            checkpoint_every=checkpoint_every,
+        )
         mapping = [name for name, model in sensors.items() if is_mapping_sensor(model)]
         if not mapping:
             raise ValueError(
@@ -321,12 +329,9 @@ class EKFSLAM(ExtendedKalmanFilter):
                     f"mapping sensor {name!r} ({type(sensors[name]).__name__}) has no mapping "
                     "function (inverse) to initialise landmarks with"
                 )
-        if checkpoint_every is not None and int(checkpoint_every) < 1:
-            raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
         self.mapping_sensors = tuple(mapping)
         ((self.num_slots, self.landmark_dim),) = shapes
         self.first_estimate_jacobians = bool(first_estimate_jacobians)
-        self.checkpoint_every = None if checkpoint_every is None else int(checkpoint_every)
 
     @property
     def joint_dim(self) -> int:
@@ -686,8 +691,6 @@ def slam_version(known: ExtendedKalmanFilter, like: EKFSLAM) -> tuple[EKFSLAM, T
         if truth is None:
             truth = model.landmarks[:, : like.landmark_dim]
         spec["sensors"][name]["model"].update(landmarks=None, num_landmarks=like.num_slots)
-    spec["slam"] = {
-        "first_estimate_jacobians": like.first_estimate_jacobians,
-        "checkpoint_every": like.checkpoint_every,
-    }
+    spec["slam"] = {"first_estimate_jacobians": like.first_estimate_jacobians}
+    spec["checkpoint_every"] = like.checkpoint_every
     return build_filter(spec, dtype=known.process_noise.std().dtype), truth

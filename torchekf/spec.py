@@ -15,7 +15,9 @@ A filter spec is a mapping::
 
 A filter with a sensor that maps its landmarks (a landmark sensor with ``landmarks: null``
 and ``num_landmarks``) is an :class:`~torchekf.slam.EKFSLAM`; its options go under
-``slam: {first_estimate_jacobians, checkpoint_every}``.
+``slam: {first_estimate_jacobians}``. ``checkpoint_every: c`` (either filter; default
+null) runs the unroll with a backward pass checkpointed every c steps
+(:mod:`torchekf.unroll`).
 
 ``class`` is a built-in name (see :data:`MOTION_MODELS`, :data:`OBSERVATION_MODELS`) or
 a dotted import path ``package.module.ClassName`` of a user model, in which case the
@@ -203,6 +205,7 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
     allowed = {
         "dt",
         "slam",
+        "checkpoint_every",
         "motion",
         "process_noise",
         "sensors",
@@ -239,6 +242,9 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")
         if sensor.get("gate") is not None:
             gates[name] = sensor["gate"]
+    every = spec.get("checkpoint_every")
+    if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
+        raise ConfigError(f"filter.checkpoint_every must be an integer >= 1 or null, got {every!r}")
     options = spec.get("slam")
     if not any(is_mapping_sensor(model) for model in sensors.values()):
         if options is not None:
@@ -247,13 +253,17 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
                 "landmarks: null and num_landmarks)"
             )
         try:
-            return ExtendedKalmanFilter(motion, process_noise, sensors, noises, gates)
+            return ExtendedKalmanFilter(
+                motion, process_noise, sensors, noises, gates, checkpoint_every=every
+            )
         except ValueError as err:
             raise ConfigError(f"filter: {err}") from err
     options = {} if options is None else options
-    check_keys(options, "filter.slam", {"first_estimate_jacobians", "checkpoint_every"})
+    check_keys(options, "filter.slam", {"first_estimate_jacobians"})
     try:
-        return EKFSLAM(motion, process_noise, sensors, noises, gates, **options)
+        return EKFSLAM(
+            motion, process_noise, sensors, noises, gates, checkpoint_every=every, **options
+        )
     except (TypeError, ValueError) as err:
         raise ConfigError(f"filter: {err}") from err
 
@@ -286,9 +296,10 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
     }
     for name, gate in ekf.gates.items():
         out["sensors"][name]["gate"] = gate
+    if ekf.checkpoint_every is not None:
+        out["checkpoint_every"] = ekf.checkpoint_every
     if isinstance(ekf, EKFSLAM):
         out["slam"] = {
             "first_estimate_jacobians": ekf.first_estimate_jacobians,
-            "checkpoint_every": ekf.checkpoint_every,
         }
     return out

@@ -11,6 +11,7 @@ beside it (``<default_root_dir>/tensorboard/``). ``trainer.logger: false`` turns
 from __future__ import annotations
 
 import logging
+import warnings
 from typing import Any
 
 from lightning.pytorch.cli import LightningCLI
@@ -42,6 +43,20 @@ class _NoTips(logging.Filter):
         return not str(record.msg).startswith("💡 Tip")
 
 
+def _quiet_third_party_deprecations() -> None:
+    """Silence deprecations raised inside Lightning's own code (its use of torch's
+    ``LeafSpec`` and of jsonargparse's old API): a user cannot act on them, and they
+    would bury the run's own output."""
+    warnings.filterwarnings(
+        "ignore",
+        message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+        module=r"lightning\.pytorch\.utilities\._pytree",
+    )
+    warnings.filterwarnings(
+        "ignore", category=DeprecationWarning, module=r"lightning\.pytorch\.cli"
+    )
+
+
 class _EKFCLI(LightningCLI):
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list[Any]):
         if config.get("logger") in (None, True):
@@ -52,6 +67,7 @@ class _EKFCLI(LightningCLI):
 def cli_main(args: list[str] | None = None, run: bool = True) -> LightningCLI:
     """Build (and by default run) the CLI; ``args`` lets tests drive it."""
     return_freed_memory()
+    _quiet_third_party_deprecations()
     rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     if not any(isinstance(f, _NoTips) for f in rank_zero.filters):
         rank_zero.addFilter(_NoTips())

@@ -1,0 +1,100 @@
+"""The checkpointed unroll of the EKF (``checkpoint_every``): identical values and
+gradients, a smaller autograd graph, the spec key round-trips, bad values are refused."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import yaml
+from helpers import CONFIG_DIR, camera_data, camera_filter, run_camera
+
+from torchekf.spec import ConfigError, build_filter, filter_spec
+
+
+def _outputs_and_grads(ekf, data, every):
+    ekf.checkpoint_every = every
+    ekf.zero_grad()
+    out = run_camera(ekf, data)
+    out.log_likelihood.sum().backward()
+    grads = {n: p.grad.clone() for n, p in ekf.named_parameters() if p.grad is not None}
+    return out, grads
+
+
+@pytest.mark.parametrize("every", [1, 7, 40])
+def test_checkpointed_values_and_gradients_equal_the_plain_ones(every):
+    """Chunks of 1 step, chunks that do not divide T = 23, and one chunk longer than T."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3, steps=23)
+    plain, g_plain = _outputs_and_grads(ekf, data, None)
+    chunked, g_chunked = _outputs_and_grads(ekf, data, every)
+    for field in ("mean", "cov", "log_likelihood", "nis", "count"):
+        torch.testing.assert_close(
+            getattr(chunked, field), getattr(plain, field), rtol=0, atol=1e-12
+        )
+    for name in ("innovations", "innovation_covs", "masks"):
+        a, b = getattr(chunked, name), getattr(plain, name)
+        assert a.keys() == b.keys() == {"camera"}
+        torch.testing.assert_close(a["camera"], b["camera"], rtol=0, atol=1e-12)
+    assert g_plain.keys() == g_chunked.keys()
+    assert {
+        "process_noise.log_std",
+        "measurement_noise.camera.log_std",
+        "sensors.camera.intrinsics.focal_scale",
+    } <= g_plain.keys()
+    for name, grad in g_plain.items():
+        assert grad.abs().sum() > 0
+        torch.testing.assert_close(g_chunked[name], grad, rtol=1e-10, atol=1e-12)
+
+
+def _saved_bytes(ekf, data) -> int:
+    """Bytes that autograd keeps for the backward pass while the forward runs."""
+    total = 0
+
+    def pack(t):
+        nonlocal total
+        total += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        run_camera(ekf, data, return_innovations=False).log_likelihood.sum()
+    return total
+
+
+def test_checkpointing_keeps_only_the_chunk_boundaries():
+    """Autograd's saved tensors during the forward pass: all T steps' intermediates
+    without checkpointing; with chunks of 10 over T = 100, the chunk inputs only."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=4, steps=100)
+    ekf.checkpoint_every = None
+    plain = _saved_bytes(ekf, data)
+    ekf.checkpoint_every = 10
+    chunked = _saved_bytes(ekf, data)
+    assert chunked < plain / 20
+
+
+def test_checkpoint_every_is_a_spec_key_that_round_trips():
+    spec = yaml.safe_load((CONFIG_DIR / "diffdrive_camera.yaml").read_text())["model"]["filter"]
+    spec["checkpoint_every"] = 25
+    ekf = build_filter(spec, base_dir=CONFIG_DIR)
+    assert ekf.checkpoint_every == 25
+    assert filter_spec(ekf)["checkpoint_every"] == 25
+    assert build_filter(filter_spec(ekf)).checkpoint_every == 25
+    del spec["checkpoint_every"]
+    plain = build_filter(spec, base_dir=CONFIG_DIR)
+    assert plain.checkpoint_every is None and "checkpoint_every" not in filter_spec(plain)
+    for bad in (0, -3, 2.5, True, "10"):
+        spec["checkpoint_every"] = bad
+        with pytest.raises(ConfigError, match="filter.checkpoint_every must be an integer >= 1"):
+            build_filter(spec, base_dir=CONFIG_DIR)
+
+
+def test_checkpoint_every_below_one_is_refused_by_the_filter():
+    ekf = camera_filter()
+    with pytest.raises(ValueError, match="checkpoint_every must be >= 1 or None, got 0"):
+        type(ekf)(
+            ekf.motion,
+            ekf.process_noise,
+            dict(ekf.sensors),
+            dict(ekf.measurement_noise),
+            checkpoint_every=0,
+        )
