@@ -44,7 +44,8 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
     from torchekf.sim import simulate, smooth_controls
     from torchekf.spec import random_landmarks
 
-    return_freed_memory()  # peak RSS then follows the tensors alive (torchekf.memory)
+    if mode == "checkpointed":
+        return_freed_memory()  # as training does for a checkpointed unroll (torchekf.memory)
     torch.set_default_dtype(torch.float64)
     cam = PinholeDepthCamera(
         random_landmarks(20, [-8.0, -8.0, 0.0], [8.0, 8.0, 2.0], seed=1),
@@ -169,7 +170,8 @@ def main() -> None:
         "pinhole-depth camera), 20 landmarks, float64; best of",
         f"{args.repeats} runs (1 run at B·T ≥ 4096 · 200) after a warm-up; peak RSS of the",
         "worker process (data and autograd graph included). c = the checkpointed unroll's",
-        "chunk length (`checkpoint_every`).",
+        "chunk length (`checkpoint_every`); the checkpointed rows run with",
+        "`torchekf.memory.return_freed_memory()`, as training does for a checkpointed unroll.",
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
         f"({info['threads']} threads), Python {info['python']}.",

@@ -35,7 +35,8 @@ def measure(num: int, batch: int, steps: int, mode: str, repeats: int) -> dict:
     from torchekf.sim import simulate_from_spec
     from torchekf.spec import build_filter
 
-    return_freed_memory()  # peak RSS then follows the tensors alive (torchekf.memory)
+    if "checkpoint" in mode:
+        return_freed_memory()  # as training does for a checkpointed unroll (torchekf.memory)
     torch.set_default_dtype(torch.float64)
     config = yaml.safe_load(CONFIG.read_text())
     sim = config["data"]["simulation"]
@@ -122,7 +123,9 @@ def main() -> None:
         f"landmarks, T = {args.steps} steps, float64; best of {args.repeats} runs after a",
         "warm-up; forward+backward with a checkpointed unroll (every "
         f"{CHECKPOINT_EVERY} steps) and without one;",
-        "peak RSS of the worker process (data and autograd graph included).",
+        "peak RSS of the worker process (data and autograd graph included); the",
+        "checkpointed rows run with `torchekf.memory.return_freed_memory()`, as training",
+        "does for a checkpointed unroll (without it checkpointing saves no resident memory).",
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
         f"({info['threads']} threads), Python {info['python']}.",

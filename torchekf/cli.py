@@ -293,9 +293,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``torchekf`` console script."""
-    from torchekf.memory import return_freed_memory
-
-    return_freed_memory()
     args = build_parser().parse_args(argv)
     try:
         if getattr(args, "batch_size", 1) is not None and getattr(args, "batch_size", 1) < 0:

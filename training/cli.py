@@ -16,7 +16,6 @@ from typing import Any
 
 from lightning.pytorch.cli import LightningCLI
 
-from torchekf.memory import return_freed_memory
 from training.data import EKFDataModule
 from training.module import EKFLearner
 
@@ -66,7 +65,6 @@ class _EKFCLI(LightningCLI):
 
 def cli_main(args: list[str] | None = None, run: bool = True) -> LightningCLI:
     """Build (and by default run) the CLI; ``args`` lets tests drive it."""
-    return_freed_memory()
     _quiet_third_party_deprecations()
     rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     if not any(isinstance(f, _NoTips) for f in rank_zero.filters):

@@ -16,6 +16,7 @@ from torchekf.exports import export_files, export_params_staged
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.fisher import format_errors
 from torchekf.fisher import standard_errors as fisher_standard_errors
+from torchekf.memory import return_freed_memory
 from torchekf.plots import plot_convergence, plot_filter_run
 from torchekf.report import (
     format_table,
@@ -188,6 +189,10 @@ class EKFLearner(L.LightningModule):
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
+        if self.ekf.checkpoint_every is not None:
+            # A checkpointed unroll is chosen to bound memory: keep the process's
+            # resident memory to the tensors alive (see torchekf.memory for the cost).
+            return_freed_memory()
 
     def on_fit_start(self) -> None:
         # Before any work: the data must fit the filter (shapes, dtype, device, values,
