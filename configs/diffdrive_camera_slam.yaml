@@ -42,7 +42,7 @@ model:
           image_size: [640, 480]
           depth_range: [0.2, 10.0]
         noise: {std: [4.5, 0.5, 0.15], learnable: true}
-    checkpoint_every: null   # 64 × 200 fits in 3.5 GB; see benchmarks/RESULTS_slam.md
+    checkpoint_every: null   # a 64 × 200 training step holds 4.1 GB; see benchmarks/RESULTS_slam.md
 data:
   num_val_sequences: 64
   simulation:

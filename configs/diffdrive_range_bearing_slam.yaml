@@ -39,7 +39,7 @@ model:
           max_range: 8.0
           min_range: 0.3
         noise: {std: [0.15, 0.006666666666666667], learnable: true}
-    checkpoint_every: 20
+    checkpoint_every: null   # plain unroll: faster, and 128 × 200 fits (see the README)
 data:
   num_val_sequences: 64
   simulation:
