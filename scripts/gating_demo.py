@@ -4,7 +4,8 @@ gate (README, "Outlier gating").
 
 Each run is ``python -m training fit --config <config>`` with the simulation's
 ``outliers: {<sensor>: {fraction, scale}}`` set and, for the gated run, the sensor's
-``gate`` and ``model.gate_from_epoch: 1``. Prints, per run, every learned σ's error
+``gate`` and ``model.gate_from_epoch: converged`` (``trainer.max_epochs`` raised to 20
+for the two stages). Prints, per run, every learned σ's error
 against the truth, and for the gated run how many of the held-out outliers the learned
 filter rejects and how many clean blocks.
 
@@ -72,7 +73,8 @@ def main() -> None:
         config = yaml.safe_load(yaml.safe_dump(base))
         if gated:
             config["model"]["filter"]["sensors"][args.sensor]["gate"] = args.gate
-            config["model"]["gate_from_epoch"] = 1
+            config["model"]["gate_from_epoch"] = "converged"
+            config["trainer"]["max_epochs"] = 20
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
             cli = fit(config, Path(tmp), args.threads)

@@ -180,14 +180,15 @@ def test_slam_gate_rejects_outliers_and_is_a_mask():
 @pytest.mark.parametrize("gate", [None, GATE])
 def test_learning_with_outliers_needs_the_gate(gate, tmp_path):
     """linear_cv with 2 % of the fixes replaced by 10σ outliers, from its wrong initial
-    values: with the gate (acting from epoch 1, after a gate-free epoch) the learned R σ is
-    within 5 % of the truth; without it the outliers inflate it by far more."""
+    values: with the gate (acting once the gate-free fit has converged) the learned R σ
+    is within 5 % of the truth; without it the outliers inflate it by far more."""
     config = yaml.safe_load((CONFIG_DIR / "linear_cv.yaml").read_text())
     config["data"]["simulation"].update(num_sequences=64, num_steps=100)
     config["data"]["simulation"]["outliers"] = {"position": {"fraction": 0.02, "scale": 10.0}}
     if gate is not None:
         config["model"]["filter"]["sensors"]["position"]["gate"] = gate
-        config["model"]["gate_from_epoch"] = 1
+        config["model"]["gate_from_epoch"] = "converged"
+        config["trainer"]["max_epochs"] = 20
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(config))
     cli = quiet_fit(path, tmp_path)
@@ -197,3 +198,12 @@ def test_learning_with_outliers_needs_the_gate(gate, tmp_path):
         assert max(abs(e) for e in errors) > 0.2
     else:
         assert max(abs(e) for e in errors) < 0.05
+        # The gates started at an epoch that had moved no parameter (rows of the
+        # history: 0 = initial, e + 1 = after epoch e), and the fit went on after it.
+        start, history = cli.model._gates_from, cli.model.history
+        assert start is not None and 1 <= start < len(history) - 1
+        assert history[start] == history[start - 1] or all(
+            abs(history[start][k] - history[start - 1][k]) <= 2e-6 * abs(history[start][k])
+            for k in history[start]
+        )
+        assert history[-1] != history[start]

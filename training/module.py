@@ -101,10 +101,15 @@ class EKFLearner(L.LightningModule):
         standard_errors: report each learned value's standard error (observed Fisher
             information on the training data, :mod:`torchekf.fisher`).
         gate_from_epoch: the sensors' χ² outlier gates (``gate`` in the filter spec) act
-            from this epoch on. A gate judges with the current R: from far-off initial
-            values it rejects clean blocks or keeps outliers, so a first gate-free epoch
-            brings the noise near the (outlier-inflated) optimum, then the gates act and
-            L-BFGS restarts on the changed objective.
+            from this epoch on, or ``"converged"``: from the first epoch after the
+            gate-free fit has converged (L-BFGS only; the fit then goes on until the gated
+            fit converges, so give it the epochs). A gate judges with the current R and
+            P: from far-off initial values it rejects clean blocks or keeps outliers (on
+            the default camera scenario one gate-free epoch is not enough: with its
+            half-learned values the gate rejects 99.8 % of the clean blocks and the fit
+            stalls), so the gate-free fit first brings the parameters to the
+            (outlier-inflated) optimum; then the gates act and L-BFGS restarts on the
+            changed objective.
         standard_errors_chunk: sequences per double back-propagation of that Hessian
             (None: all at once, the fastest; a chunk bounds the memory, e.g. for SLAM).
         consistency_level: level of the held-out χ² consistency check run before and
@@ -123,7 +128,7 @@ class EKFLearner(L.LightningModule):
         plots: bool = True,
         standard_errors: bool = True,
         standard_errors_chunk: int | None = None,
-        gate_from_epoch: int = 0,
+        gate_from_epoch: int | str = 0,
         consistency_level: float = 0.95,
     ) -> None:
         super().__init__()
@@ -175,9 +180,21 @@ class EKFLearner(L.LightningModule):
                 f"standard_errors_chunk must be >= 1 or null, got {standard_errors_chunk}"
             )
         self.standard_errors_chunk = standard_errors_chunk
-        if gate_from_epoch < 0:
+        if gate_from_epoch == "converged":
+            if name != "lbfgs":
+                raise ConfigError(
+                    "gate_from_epoch: converged needs the lbfgs optimizer (its convergence "
+                    "is an epoch that moves no parameter)"
+                )
+        elif isinstance(gate_from_epoch, bool) or not isinstance(gate_from_epoch, int):
+            raise ConfigError(
+                f"gate_from_epoch must be an integer >= 0 or 'converged', got {gate_from_epoch!r}"
+            )
+        elif gate_from_epoch < 0:
             raise ConfigError(f"gate_from_epoch must be >= 0, got {gate_from_epoch}")
-        self.gate_from_epoch = int(gate_from_epoch)
+        self.gate_from_epoch = gate_from_epoch
+        # With gate_from_epoch "converged": the epoch from which the gates act (None: not yet).
+        self._gates_from: int | None = None
         self.consistency_level = float(consistency_level)
         self.dt: float | None = None
         self.summary: dict[str, Any] = {}
@@ -256,12 +273,16 @@ class EKFLearner(L.LightningModule):
         no progress — its line searches found no decrease — and so would every later
         one: the fit has converged and stops instead of spending more epochs."""
         optimizer = self.optimizers()
-        self.ekf.gating = self.current_epoch >= self.gate_from_epoch
-        if self.ekf.gates and 0 < self.gate_from_epoch == self.current_epoch:
-            # The gates start: a new objective, no curvature or progress carries over.
-            getattr(optimizer, "optimizer", optimizer).state.clear()
-            self._epoch_start = None
-        if not isinstance(getattr(optimizer, "optimizer", optimizer), torch.optim.LBFGS):
+        inner = getattr(optimizer, "optimizer", optimizer)
+        if self.gate_from_epoch == "converged":
+            self.ekf.gating = self._gates_from is not None
+        else:
+            self.ekf.gating = self.current_epoch >= self.gate_from_epoch
+            if self.ekf.gates and 0 < self.gate_from_epoch == self.current_epoch:
+                # The gates start: a new objective, no curvature or progress carries over.
+                inner.state.clear()
+                self._epoch_start = None
+        if not isinstance(inner, torch.optim.LBFGS):
             return
         now = torch.cat([p.detach().flatten() for p in self.ekf.parameters() if p.requires_grad])
         if self._epoch_start is not None and self._epoch_start.shape == now.shape:
@@ -269,6 +290,16 @@ class EKFLearner(L.LightningModule):
             # a relative change of 1e-6 of a σ or a focal length, 1e-4 px of a principal
             # point — far below anything the data determine.
             if (now - self._epoch_start.to(now)).abs().max().item() <= 1e-6:
+                if self.ekf.gates and self.gate_from_epoch == "converged" and not self.ekf.gating:
+                    self._gates_from = self.current_epoch
+                    self.ekf.gating = True
+                    inner.state.clear()
+                    self._epoch_start = now.clone()
+                    self.print(
+                        f"epoch {self.current_epoch}: converged without the gates; "
+                        "the gates act from here"
+                    )
+                    return
                 self.print(f"epoch {self.current_epoch}: converged (no parameter moved)")
                 self.trainer.should_stop = True
                 return
@@ -336,13 +367,20 @@ class EKFLearner(L.LightningModule):
         self._record_epoch()
         checkpoint["torchekf_history"] = self.history
         checkpoint["torchekf_epoch_start"] = self._epoch_start
+        checkpoint["torchekf_gates_from"] = self._gates_from
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.dt = checkpoint.get("torchekf_dt")
         self.history = list(checkpoint.get("torchekf_history", self.history))
         self._epoch_start = checkpoint.get("torchekf_epoch_start")
+        self._gates_from = checkpoint.get("torchekf_gates_from")
 
     def on_fit_end(self) -> None:
+        if self.ekf.gates and self.gate_from_epoch == "converged" and self._gates_from is None:
+            self.print(
+                "gate_from_epoch: converged, but the gate-free fit did not converge within "
+                "trainer.max_epochs: the gates never acted"
+            )
         dm = getattr(self.trainer, "datamodule", None)
         true_filter = getattr(dm, "true_filter", None)
         true_map = None
