@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from torchekf.io import run_on_data
 from training.cli import cli_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,17 +92,8 @@ def main() -> None:
             dm = cli.datamodule
             val = dm.val_data
             ekf = cli.model.ekf
-            sensors = [n for n in ekf.sensors if f"meas_{n}" in val]
             with torch.no_grad():
-                result = ekf(
-                    val["controls"],
-                    {n: val[f"meas_{n}"] for n in sensors},
-                    val["initial_mean"],
-                    val["initial_cov"],
-                    float(val["dt"]),
-                    {n: val[f"mask_{n}"] for n in sensors},
-                    return_innovations=False,
-                )
+                result = run_on_data(ekf, val, return_innovations=False)
             hit = val[f"outlier_{args.sensor}"]
             gate = result.gated[args.sensor]
             clean = val[f"mask_{args.sensor}"] & ~hit

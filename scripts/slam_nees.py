@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from torchekf.io import run_on_data
 from torchekf.sim import simulate_from_spec
 from torchekf.slam import slam_version
 
@@ -40,16 +41,8 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 def nees(ekf, data) -> torch.Tensor:
     """ε_{i,t} ``(M, T)`` of the robot state."""
-    sensors = [n for n in ekf.sensors if f"meas_{n}" in data]
     with torch.no_grad():
-        result = ekf(
-            data["controls"],
-            {n: data[f"meas_{n}"] for n in sensors},
-            data["initial_mean"],
-            data["initial_cov"],
-            float(data["dt"]),
-            {n: data[f"mask_{n}"] for n in sensors},
-        )
+        result = run_on_data(ekf, data)
     err = ekf.motion.state_space.local(result.mean, data["states"])
     white = torch.linalg.solve(result.cov, err[..., None])[..., 0]
     return (err * white).sum(-1), result

@@ -57,6 +57,7 @@ __all__ = [
     "export_params",
     "load_data",
     "load_params",
+    "run_on_data",
     "save_data",
 ]
 
@@ -81,6 +82,36 @@ def save_data(path: str | Path, data: Mapping[str, Tensor]) -> None:
         for k, v in data.items()
     }
     np.savez_compressed(path, **arrays)
+
+
+def run_on_data(ekf: ExtendedKalmanFilter, data: Mapping[str, Tensor], **options: Any):
+    """Run ``ekf`` on a data dict of the npz format (:func:`load_data`, a simulation, or
+    a collated batch of them): ``controls``, ``initial_mean``, ``initial_cov``, ``dt``
+    and, per sensor, ``meas_<name>`` with its optional ``mask_<name>``.
+
+    Args:
+        ekf: the filter (an :class:`~torchekf.slam.EKFSLAM` returns its SLAM result).
+        data: the arrays; ``dt`` a number or a tensor of one value per sequence, which
+            must all be equal.
+        **options: keyword arguments of the filter's ``forward`` (``return_innovations``,
+            ``update_form``, ``initial_landmarks`` …).
+
+    Returns:
+        The filter's result (:class:`~torchekf.filter.FilterResult`).
+    """
+    dt = torch.as_tensor(data["dt"])
+    if dt.ndim and not torch.all(dt == dt.reshape(-1)[0]):
+        raise ValueError("all sequences of a batch must share one dt")
+    sensors = [k[5:] for k in data if k.startswith("meas_")]
+    return ekf(
+        data["controls"],
+        {n: data[f"meas_{n}"] for n in sensors},
+        data["initial_mean"],
+        data["initial_cov"],
+        dt.reshape(-1)[0].item(),
+        {n: data[f"mask_{n}"] for n in sensors if f"mask_{n}" in data},
+        **options,
+    )
 
 
 def load_data(

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from torchekf.checks import staged_outputs
 from torchekf.consistency import ConsistencyReport
+from torchekf.io import run_on_data
 from torchekf.trajectory import position_covariance, world_poses
 
 __all__ = [
@@ -314,14 +315,7 @@ def plot_filter_run(
         raise ValueError(f"sequence {sequence} out of range: the data has {batch} sequences")
     sensors = [k[5:] for k in data if k.startswith("meas_")]
     with torch.no_grad():
-        result = ekf(
-            data["controls"],
-            {n: data[f"meas_{n}"] for n in sensors},
-            data["initial_mean"],
-            data["initial_cov"],
-            float(data["dt"]),
-            {n: data[f"mask_{n}"] for n in sensors},
-        )
+        result = run_on_data(ekf, data)
     report = report or check_consistency(ekf, data, level)
     states = data["states"][sequence] if "states" in data else None
     names = {n: getattr(ekf.sensors[n], "measurement_names", None) for n in sensors}

@@ -16,6 +16,7 @@ from torchekf.exports import export_files, export_params_staged
 from torchekf.filter import ExtendedKalmanFilter, FilterResult
 from torchekf.fisher import format_errors
 from torchekf.fisher import standard_errors as fisher_standard_errors
+from torchekf.io import run_on_data
 from torchekf.memory import return_freed_memory
 from torchekf.plots import plot_convergence, plot_filter_run
 from torchekf.report import (
@@ -36,20 +37,9 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 def run_filter(ekf: ExtendedKalmanFilter, batch: dict[str, torch.Tensor]) -> FilterResult:
-    """Run ``ekf`` on a collated batch of the npz format."""
-    dt = batch["dt"]
-    if dt.ndim and not torch.all(dt == dt.reshape(-1)[0]):
-        raise ValueError("all sequences of a batch must share one dt")
-    sensors = [k[5:] for k in batch if k.startswith("meas_")]
-    return ekf(
-        batch["controls"],
-        {n: batch[f"meas_{n}"] for n in sensors},
-        batch["initial_mean"],
-        batch["initial_cov"],
-        dt.reshape(-1)[0].item(),
-        {n: batch[f"mask_{n}"] for n in sensors if f"mask_{n}" in batch},
-        return_innovations=False,
-    )
+    """Run ``ekf`` on a collated batch of the npz format, as training does (no
+    innovations kept)."""
+    return run_on_data(ekf, batch, return_innovations=False)
 
 
 def filter_loss(

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from golden.scenarios import SCENARIOS, golden_path  # noqa: E402
+from torchekf.io import run_on_data  # noqa: E402
 from torchekf.sim import simulate_from_spec  # noqa: E402
 from torchekf.spec import build_filter  # noqa: E402
 
@@ -34,19 +35,8 @@ FORMS = ("information", "covariance")
 
 
 def run(ekf, data, form: str) -> dict[str, torch.Tensor]:
-    # The filter's own sensor order: sequential updates of nonlinear sensors do not commute.
-    sensors = [n for n in ekf.sensors if f"meas_{n}" in data]
     ekf.zero_grad()
-    result = ekf(
-        data["controls"],
-        {n: data[f"meas_{n}"] for n in sensors},
-        data["initial_mean"],
-        data["initial_cov"],
-        float(data["dt"]),
-        {n: data[f"mask_{n}"] for n in sensors},
-        return_innovations=False,
-        update_form=form,
-    )
+    result = run_on_data(ekf, data, return_innovations=False, update_form=form)
     result.log_likelihood.sum().backward()
     out = {
         f"{form}.mean": result.mean,
