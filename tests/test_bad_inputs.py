@@ -756,14 +756,9 @@ def test_loss_of_definiteness_names_step_and_sequence():
     assert "step" in str(err.value) and "sequence" in str(err.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="filter core: ExtendedKalmanFilter.forward does not run the input checks of "
-    "torchekf.checks.check_filter_inputs (T = 0 fails in torch.stack; integer, float32, "
-    "asymmetric inputs run); fix belongs in validate_inputs",
-)
 @pytest.mark.parametrize("bad", ["T0", "int", "float32", "asymmetric"])
 def test_forward_checks_its_inputs(bad):
+    """The filter's forward runs torchekf.checks.check_filter_inputs itself."""
     ekf = camera_filter()
     d = _data()
     u, z, x0, p0 = d["controls"], d["meas_camera"], d["initial_mean"], d["initial_cov"]

@@ -32,6 +32,7 @@ from torchekf.filter import check_dt
 
 __all__ = [
     "DataError",
+    "InputTypeError",
     "ParamsFileError",
     "CheckpointError",
     "ModelOutputError",
@@ -54,6 +55,10 @@ SYMMETRY_RTOL = 1e-10
 
 class DataError(ValueError):
     """A data file or a filter input is malformed."""
+
+
+class InputTypeError(DataError, TypeError):
+    """A filter input of the wrong type or dtype (both a DataError and a TypeError)."""
 
 
 class ParamsFileError(ValueError):
@@ -331,14 +336,14 @@ def check_filter_inputs(
     ]
     for name, t in named:
         if not isinstance(t, Tensor):
-            raise DataError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+            raise InputTypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
         if not torch.is_floating_point(t):
-            raise DataError(
+            raise InputTypeError(
                 f"{name} must be a floating-point tensor (the filter's dtype is {dtype}), "
                 f"got {t.dtype}"
             )
         if t.dtype != dtype:
-            raise DataError(
+            raise InputTypeError(
                 f"{name} has dtype {t.dtype} but the filter's parameters are {dtype}; "
                 f"convert one of them (e.g. tensor.to({dtype}))"
             )
@@ -349,7 +354,7 @@ def check_filter_inputs(
     for name, m in (masks or {}).items():
         if not isinstance(m, Tensor) or m.dtype != torch.bool:
             got = m.dtype if isinstance(m, Tensor) else type(m).__name__
-            raise DataError(f"masks[{name!r}] must be a bool tensor, got {got}")
+            raise InputTypeError(f"masks[{name!r}] must be a bool tensor, got {got}")
         if m.device != device:
             raise DataError(
                 f"masks[{name!r}] is on device {m.device} but the filter is on {device}"

@@ -570,7 +570,11 @@ class ExtendedKalmanFilter(nn.Module):
             raise ValueError(
                 f"update_form must be 'auto', 'information' or 'covariance', got {update_form!r}"
             )
-        self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
+        # All input checks, not only shapes: types, dtypes, devices, B, T ≥ 1, finite
+        # values, a symmetric positive-definite initial_cov, the models' output shapes.
+        from torchekf.checks import check_filter_inputs  # torchekf.checks imports this module
+
+        check_filter_inputs(self, controls, measurements, initial_mean, initial_cov, masks, dt)
         masks = masks or {}
         process_cov = self.process_noise.matrix()
         chols = {name: self.measurement_noise[name].cholesky() for name in measurements}

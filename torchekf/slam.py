@@ -405,7 +405,9 @@ class EKFSLAM(ExtendedKalmanFilter):
             :class:`SlamResult`.
         """
         dt = check_dt(dt)
-        self.validate_inputs(controls, measurements, initial_mean, initial_cov, masks)
+        from torchekf.checks import check_filter_inputs  # torchekf.checks imports the filter
+
+        check_filter_inputs(self, controls, measurements, initial_mean, initial_cov, masks, dt)
         masks = dict(masks or {})
         batch, steps = controls.shape[:2]
         d_r, w, n = self.tangent_dim, self.landmark_dim, self.num_slots
