@@ -102,9 +102,9 @@ def nll_hessian(
         ekf: the filter.
         data: a data dict; L sums over all its sequences.
         chunk: sequences per double back-propagation; None (default) = all at once, the
-            fastest (the filter's cost is per-op overhead: on the default scenario, 256
-            sequences at once took 42 s, four chunks of 64 took 184 s); a chunk bounds
-            the memory of the double back-propagation graph.
+            fastest (the filter's cost is largely per-op overhead: on the default
+            scenario 256 sequences at once take 34 s and 1.7 GB); a chunk bounds the
+            memory of the double back-propagation graph.
         loss: ``loss(ekf, data, index) -> scalar`` (default :func:`innovation_nll`).
         active: bool ``(P,)``: the entries of θ whose rows (and columns) are wanted;
             the others are left 0 and cost nothing (default: all).
