@@ -431,6 +431,15 @@ case("config-loss", ConfigError, "loss must be one of", "'mae'")(lambda t: learn
 case("config-optimizer-key", ConfigError, "unknown key(s) ['momentum']")(
     lambda t: learner(optimizer={"name": "adam", "momentum": 0.9})
 )
+case("config-gate-from-epoch", ConfigError, "gate_from_epoch", "'soon'", "'converged'")(
+    lambda t: learner(gate_from_epoch="soon")
+)
+case("config-gate-converged-adam", ConfigError, "gate_from_epoch: converged", "lbfgs")(
+    lambda t: learner(gate_from_epoch="converged", optimizer={"name": "adam"})
+)
+case("config-checkpoint-every", ConfigError, "filter.checkpoint_every", "0")(
+    lambda t: EKFLearner(filter={**filter_spec(camera_filter()), "checkpoint_every": 0})
+)
 
 # --- API calls: filter inputs checked before filtering ----------------------------------
 
