@@ -8,6 +8,7 @@ import torch
 
 from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter
+from torchekf.io import run_on_data
 from torchekf.lie_spaces import ProductSpace, SO3Space
 from torchekf.manifolds import VectorSpace
 from torchekf.models import (
@@ -189,13 +190,4 @@ def model_outputs(model: MotionModel | ObservationModel, *args) -> dict[str, tor
 
 def run_npz(ekf, data, **kw):
     """Run ``ekf`` on a data dict of the npz format, every ``meas_<name>`` sensor in it."""
-    sensors = [k[5:] for k in data if k.startswith("meas_")]
-    return ekf(
-        data["controls"],
-        {n: data[f"meas_{n}"] for n in sensors},
-        data["initial_mean"],
-        data["initial_cov"],
-        float(data["dt"]),
-        {n: data[f"mask_{n}"] for n in sensors if f"mask_{n}" in data},
-        **kw,
-    )
+    return run_on_data(ekf, data, **kw)
