@@ -22,7 +22,8 @@ from torchekf.checks import (
     check_filter_inputs,
 )
 from torchekf.cli import CommandError, main
-from torchekf.filter import ExtendedKalmanFilter
+from torchekf.errors import FilterDivergenceError
+from torchekf.filter import ExtendedKalmanFilter, cholesky_with_jitter
 from torchekf.io import export_params, load_data, load_params, save_data
 from torchekf.manifolds import VectorSpace
 from torchekf.models import DifferentialDrive, FunctionMotionModel, FunctionObservationModel
@@ -732,37 +733,51 @@ def test_output_written_only_on_success(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["ok.npz"]
 
 
-# --- the filter core: known gaps, for the filter side (xfail until fixed there) ---------
+# --- the filter core: a run that loses definiteness midway --------------------------------
 
 
-def _blow_up_filter() -> ExtendedKalmanFilter:
-    """x⁺ = 1e80 x: P grows by 1e160 per step and overflows to inf at step 1."""
+def _blow_up_filter(checkpoint_every: int | None = None) -> ExtendedKalmanFilter:
+    """x⁺ = (1 + 1e200 u) x: a step with u = 1 overflows P (F² = 1e400) to inf; with
+    u = 0 the sequence stays well behaved."""
     space = VectorSpace(1)
     return ExtendedKalmanFilter(
-        FunctionMotionModel(lambda x, u, dt: 1e80 * x, 1, 1, space),
+        FunctionMotionModel(lambda x, u, dt: (1.0 + 1e200 * u) * x, 1, 1, space),
         DiagonalCovariance([1.0]),
         {"pos": FunctionObservationModel(lambda x: x[None], space, VectorSpace(1))},
         {"pos": DiagonalCovariance([1.0])},
+        checkpoint_every=checkpoint_every,
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="filter core: a covariance that loses definiteness mid-run raises "
-    "'the predicted covariance P is not positive definite' without the step, the "
-    "sequence or the likely cause (fix belongs in torchekf/filter.py)",
-)
-def test_loss_of_definiteness_names_step_and_sequence():
-    ekf = _blow_up_filter()
+@pytest.mark.parametrize("checkpoint_every", [None, 2])
+def test_loss_of_definiteness_names_step_sequence_sensor_and_cause(checkpoint_every):
+    ekf = _blow_up_filter(checkpoint_every)
+    controls = torch.zeros(3, 5, 1)
+    controls[1, 1:] = 1.0  # sequence 1 diverges from step 1 on
+    initial_mean = torch.ones(3, 1, requires_grad=True)
     with pytest.raises(torch.linalg.LinAlgError) as err:
         ekf(
-            torch.zeros(2, 5, 1),
-            {"pos": torch.zeros(2, 5, 1, 1)},
-            torch.ones(2, 1),
-            torch.eye(1).expand(2, 1, 1),
+            controls,
+            {"pos": torch.zeros(3, 5, 1, 1)},
+            initial_mean,
+            torch.eye(1).expand(3, 1, 1),
             0.1,
         )
-    assert "step" in str(err.value) and "sequence" in str(err.value)
+    assert isinstance(err.value, FilterDivergenceError)
+    assert (err.value.step, err.value.sequences, err.value.sensor) == (1, [1], "pos")
+    message = str(err.value)
+    assert "at step 1" in message and "sequence(s) [1]" in message and "'pos'" in message
+    assert "inf/NaN" in message and "motion model" in message
+
+
+def test_indefinite_finite_matrix_names_round_off():
+    mat = torch.eye(2).repeat(4, 1, 1)
+    mat[2] = torch.tensor([[1.0, 2.0], [2.0, 1.0]])
+    with pytest.raises(FilterDivergenceError) as err:
+        cholesky_with_jitter(mat, "the innovation covariance S")
+    assert err.value.sequences == [2] and not err.value.nonfinite
+    assert str(err.value).startswith("the innovation covariance S is not positive definite")
+    assert "round-off" in str(err.value) and "(B = 4)" in str(err.value)
 
 
 @pytest.mark.parametrize("bad", ["T0", "int", "float32", "asymmetric"])

@@ -57,6 +57,20 @@ def test_simulation_matches_golden(name):
         torch.testing.assert_close(value, stored[key], equal_nan=True, msg=key, **TOL)
 
 
+def assert_close_to_scale(value: torch.Tensor, expected: torch.Tensor, key: str) -> None:
+    """max |value − expected| ≤ 1e-12 · max(1, max |expected|).
+
+    Filter outputs are sums over steps and landmarks; another CPU's BLAS kernels order
+    those sums differently (AMD EPYC vs the Intel Xeon that wrote the files: 6.8e-12
+    on a log-likelihood tensor whose largest entry is 46), so an entry-wise 1e-12 is
+    below what float64 reproduces across machines. A relative 1e-12 on the tensor's
+    scale still catches any change of the algorithm."""
+    assert value.shape == expected.shape, f"{key}: shape {value.shape} != {expected.shape}"
+    scale = max(1.0, expected.abs().max().item())
+    error = (value - expected).abs().max().item()
+    assert error <= 1e-12 * scale, f"{key}: max error {error:.3g} > 1e-12 × {scale:.3g}"
+
+
 @pytest.mark.parametrize("form", FORMS)
 @pytest.mark.parametrize("name", NAMES)
 def test_filter_outputs_and_gradients_match_golden(name, form):
@@ -68,4 +82,4 @@ def test_filter_outputs_and_gradients_match_golden(name, form):
     expected = {k: v for k, v in golden.items() if k.startswith(f"{form}.")}
     assert set(out) == set(expected), "outputs or learnable parameters differ"
     for key, value in out.items():
-        torch.testing.assert_close(value, expected[key], msg=key, **TOL)
+        assert_close_to_scale(value, expected[key], key)

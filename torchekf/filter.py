@@ -51,6 +51,7 @@ import torch
 from torch import Tensor, nn
 
 from torchekf.chi2 import chi2_quantile
+from torchekf.errors import FilterDivergenceError
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.noise import Covariance
 from torchekf.unroll import scan
@@ -77,17 +78,32 @@ def symmetrize(mat: Tensor) -> Tensor:
 def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:
     """Cholesky factor of ``mat`` ``(*B, d, d)``; on failure retry with a jitter of
     1e-12·trace/d (float64) or 1e-6·trace/d (lower precision), which only matters once
-    P has lost definiteness; ``name`` is the matrix in the error if that fails too."""
+    P has lost definiteness; if that fails too, raise :class:`FilterDivergenceError`
+    naming ``name`` and the failed batch indices (the unroll adds the step). A factor
+    with an inf/NaN diagonal (an overflowed ``mat``) counts as a failure."""
     chol, info = torch.linalg.cholesky_ex(mat)
-    if bool((info != 0).any()):
+    failed = _failed(chol, info)
+    if bool(failed.any()):
         eps = 1e-12 if mat.dtype == torch.float64 else 1e-6
         d = mat.shape[-1]
         scale = mat.diagonal(dim1=-2, dim2=-1).abs().sum(-1).clamp_min(1e-30) / d
         eye = torch.eye(d, dtype=mat.dtype, device=mat.device)
         chol, info = torch.linalg.cholesky_ex(mat + eps * scale[..., None, None] * eye)
-        if bool((info != 0).any()):
-            raise torch.linalg.LinAlgError(f"{name} is not positive definite")
+        failed = _failed(chol, info)
+        if bool(failed.any()):
+            bad = failed.reshape(failed.shape[0], -1).any(-1) if failed.dim() else failed[None]
+            raise FilterDivergenceError(
+                name,
+                bad.nonzero()[:, 0].tolist(),
+                bad.shape[0],
+                not bool(torch.isfinite(mat[bad] if failed.dim() else mat).all()),
+            )
     return chol
+
+
+def _failed(chol: Tensor, info: Tensor) -> Tensor:
+    """Per matrix ``(*B,)``: the factorisation failed or produced a non-finite factor."""
+    return (info != 0) | ~torch.isfinite(chol.diagonal(dim1=-2, dim2=-1)).all(-1)
 
 
 def predict(
@@ -592,17 +608,20 @@ class ExtendedKalmanFilter(nn.Module):
             count = controls.new_zeros(batch)
             used, gated, innovations, innov_covs = [], [], [], []
             for name in order:
-                res = update(
-                    mean,
-                    cov,
-                    self.sensors[name],
-                    chols[name],
-                    measurements[name][:, t],
-                    masks[name][:, t] if name in masks else None,
-                    return_innovation_cov=return_innovations,
-                    form=update_form,
-                    gate_threshold=self.active_gates().get(name),
-                )
+                try:
+                    res = update(
+                        mean,
+                        cov,
+                        self.sensors[name],
+                        chols[name],
+                        measurements[name][:, t],
+                        masks[name][:, t] if name in masks else None,
+                        return_innovation_cov=return_innovations,
+                        form=update_form,
+                        gate_threshold=self.active_gates().get(name),
+                    )
+                except FilterDivergenceError as err:
+                    raise err.at(sensor=name) from None
                 mean, cov = res.mean, res.cov
                 ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
                 used.append(res.used)

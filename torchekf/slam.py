@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchekf.errors import FilterDivergenceError
 from torchekf.filter import (
     ExtendedKalmanFilter,
     FilterResult,
@@ -463,9 +464,12 @@ class EKFSLAM(ExtendedKalmanFilter):
                 used = schedule["used"][name][:, t]
                 kept = schedule["kept"][name][t]
                 if kept:
-                    mean, lms, p, terms = self._update(
-                        name, mean, lms, first, p, z, used, kept, chols[name]
-                    )
+                    try:
+                        mean, lms, p, terms = self._update(
+                            name, mean, lms, first, p, z, used, kept, chols[name]
+                        )
+                    except FilterDivergenceError as err:
+                        raise err.at(sensor=name) from None
                     ll, nis, count = ll + terms[0], nis + terms[1], count + terms[2]
                     if name in rejected:
                         rejected[name] = terms[3]

@@ -18,6 +18,8 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from torchekf.errors import FilterDivergenceError
+
 __all__ = ["scan"]
 
 Step = Callable[[int, tuple[Tensor, ...]], tuple[tuple[Tensor, ...], tuple[Tensor, ...]]]
@@ -28,7 +30,10 @@ def _run(
 ) -> tuple[tuple[Tensor, ...], list[tuple[Tensor, ...]]]:
     outputs = []
     for t in range(start, stop):
-        carry, out = step(t, carry)
+        try:
+            carry, out = step(t, carry)
+        except FilterDivergenceError as err:
+            raise err.at(step=t) from None
         outputs.append(out)
     return carry, outputs
 
