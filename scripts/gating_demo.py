@@ -1,16 +1,18 @@
 """Learning with outliers: a config's scenario with a fraction of the measured blocks
-replaced by s-σ outliers, learned from its wrong initial values with and without the χ²
-gate (README, "Outlier gating").
+replaced by s-σ outliers, learned from its wrong initial values without a gate, with the
+χ² gate rejecting outliers, and with its robust alternative, Huber down-weighting
+(README, "Outlier gating").
 
 Each run is ``python -m training fit --config <config>`` with the simulation's
-``outliers: {<sensor>: {fraction, scale}}`` set and, for the gated run, the sensor's
-``gate`` and ``model.gate_from_epoch: converged`` (``trainer.max_epochs`` raised to 20
-for the two stages). Prints, per run, every learned σ's error
-against the truth, and for the gated run how many of the held-out outliers the learned
-filter rejects and how many clean blocks.
+``outliers: {<sensor>: {fraction, scale}}`` set and, for the gated runs, the sensor's
+``gate`` (and ``gate_mode: huber``) and ``model.gate_from_epoch: converged``
+(``trainer.max_epochs`` raised to 20 for the two stages). Prints, per run, every learned
+σ's error against the truth, and for the gated runs how many of the held-out outliers
+the learned filter's gate acts on (rejects or down-weights) and how many clean blocks.
 
     python scripts/gating_demo.py [--config configs/diffdrive_camera.yaml] [--sensor camera]
         [--fraction 0.01] [--scale 10] [--gate 0.999] [--num-sequences 256] [--num-steps 200]
+        [--runs none,reject,huber]
 """
 
 from __future__ import annotations
@@ -51,7 +53,13 @@ def main() -> None:
     parser.add_argument("--num-sequences", type=int, default=None)
     parser.add_argument("--num-steps", type=int, default=None)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--runs", default="none,reject,huber", help="comma-separated: none, reject, huber"
+    )
     args = parser.parse_args()
+    runs = args.runs.split(",")
+    if not runs or set(runs) - {"none", "reject", "huber"}:
+        parser.error(f"--runs must list none, reject and/or huber, got {args.runs!r}")
     base = yaml.safe_load(Path(args.config).read_text())
     sim = base["data"]["simulation"]
     if args.num_sequences:
@@ -70,10 +78,12 @@ def main() -> None:
         f"{100 * args.fraction:g} % of the {args.sensor} blocks replaced by {args.scale:g}σ "
         f"outliers; gate p = {args.gate}"
     )
-    for gated in (False, True):
+    for mode in runs:
+        gated = mode != "none"
         config = yaml.safe_load(yaml.safe_dump(base))
         if gated:
             config["model"]["filter"]["sensors"][args.sensor]["gate"] = args.gate
+            config["model"]["filter"]["sensors"][args.sensor]["gate_mode"] = mode
             config["model"]["gate_from_epoch"] = "converged"
             config["trainer"]["max_epochs"] = 20
         with tempfile.TemporaryDirectory() as tmp:
@@ -81,7 +91,7 @@ def main() -> None:
             cli = fit(config, Path(tmp), args.threads)
             wall = time.perf_counter() - start
         learned, true = cli.model.summary["learned"], cli.model.summary["true"]
-        label = "with the gate" if gated else "without a gate"
+        label = {"none": "without a gate", "reject": "rejecting", "huber": "Huber"}[mode]
         rows = [
             f"{k} {100 * (v / true[k] - 1):+.2f} %"
             for k, v in learned.items()
@@ -98,7 +108,7 @@ def main() -> None:
             gate = result.gated[args.sensor]
             clean = val[f"mask_{args.sensor}"] & ~hit
             print(
-                f"held-out: {int((gate & hit).sum())} of {int(hit.sum())} outliers rejected "
+                f"held-out: {int((gate & hit).sum())} of {int(hit.sum())} outliers beyond the gate "
                 f"({100 * (gate & hit).sum() / hit.sum():.1f} %), "
                 f"{int((gate & clean).sum())} of {int(clean.sum())} clean blocks "
                 f"({100 * (gate & clean).sum() / clean.sum():.2f} %)"

@@ -65,8 +65,13 @@ __all__ = [
     "block_mahalanobis",
     "check_dt",
     "cholesky_with_jitter",
+    "huber_root_weight",
+    "removed_logdet",
     "symmetrize",
+    "GATE_MODES",
 ]
+
+GATE_MODES = ("reject", "huber")
 
 
 def symmetrize(mat: Tensor) -> Tensor:
@@ -174,6 +179,7 @@ def update(
     compact: bool = True,
     form: str = "auto",
     gate_threshold: float | None = None,
+    gate_mode: str = "reject",
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
 
@@ -183,6 +189,16 @@ def update(
     missing measurement and reported in ``gated``. The decision is taken on detached
     values (it is not differentiable; the gradient is that of the update with those
     blocks left out).
+
+    With ``gate_mode="huber"`` such a block is kept but down-weighted by Huber's weight
+    w_i = min(1, √γ / d_i): its noise is inflated, R → R / w_i, so that its pull on the
+    state grows like d_i instead of d_i² (bounded influence), and its log-likelihood term
+    −½ (yᵀ S̃⁻¹ y + log det S̃) uses that S̃ (for large d_i the quadratic term grows
+    linearly in d_i, as Huber's loss). It is reported in ``gated`` too. w_i is taken on
+    detached values, as in iteratively reweighted least squares: the gradient is that of
+    the likelihood with the R_i / w_i held fixed. ``innovation`` and ``innovation_cov``
+    stay those of the model (S_i with R); ``nis`` and ``log_likelihood`` are the
+    down-weighted ones.
 
     Args:
         mean: x⁻ ``(B, n)``.
@@ -198,12 +214,16 @@ def update(
             (Joseph form) or ``"auto"``: covariance when K'·m < d, else information (see
             the module docstring; both give the same result).
         gate_threshold: γ, e.g. the χ²_m quantile of a gate probability; None: no gate.
+        gate_mode: what the gate does with a block beyond γ: ``"reject"`` (mask it) or
+            ``"huber"`` (down-weight it by w_i, above).
 
     Returns:
         :class:`UpdateResult`.
     """
     if form not in ("auto", "information", "covariance"):
         raise ValueError(f"form must be 'auto', 'information' or 'covariance', got {form!r}")
+    if gate_mode not in GATE_MODES:
+        raise ValueError(f"gate_mode must be one of {GATE_MODES}, got {gate_mode!r}")
     batch = mean.shape[0]
     d = model.state_space.tangent_dim
     _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
@@ -228,12 +248,17 @@ def update(
     pred, jac, valid = model.predict(mean, index)
     used = valid & present
     gated = torch.zeros_like(used)
+    root_w = used.to(mean.dtype)
     if gate_threshold is not None:
         r = noise_chol @ noise_chol.mT
         s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac) + r
         distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
         gated = used & (distance > gate_threshold)
-        used = used & ~gated
+        if gate_mode == "huber":
+            root_w = root_w * huber_root_weight(distance, gated, gate_threshold)
+        else:
+            used = used & ~gated
+            root_w = used.to(mean.dtype)
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
@@ -243,7 +268,9 @@ def update(
     count = weight.sum(-1) * m
     use_covariance = form == "covariance" or (form == "auto" and innov.shape[1] * m < d)
     solve = _covariance_form if use_covariance else _information_form
-    new_delta, new_cov, nis, logdet_s = solve(cov, jac, innov, weight, noise_chol)
+    new_delta, new_cov, nis, logdet_s = solve(
+        cov, jac, innov * root_w[..., None], root_w, noise_chol
+    )
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
 
@@ -281,13 +308,38 @@ def block_mahalanobis(
     return torch.where(used, white.pow(2).sum(-1), 0.0)
 
 
+@torch.no_grad()
+def huber_root_weight(distance: Tensor, beyond: Tensor, threshold: float) -> Tensor:
+    """√w_i with Huber's weight w_i = min(1, √γ / d_i), on detached values.
+
+    Scaling a block's whitened H_i and y_i by √w_i is its update with R / w_i.
+
+    Args:
+        distance: d_i² per block ``(B, K)``. beyond: blocks with d_i² > γ ``(B, K)``.
+        threshold: γ.
+
+    Returns:
+        ``(B, K)``: (γ / d_i²)^¼ where ``beyond``, else 1.
+    """
+    return torch.where(beyond, (threshold / distance.clamp_min(threshold)).pow(0.25), 1.0)
+
+
+def removed_logdet(root_w: Tensor, m: int, logdet_r: Tensor) -> Tensor:
+    """What the blocks' scaling removes from Σ_i log det R: log det R for an unused block
+    (√w_i = 0), 2m log √w_i = m log w_i for a down-weighted one (log det(R / w_i) =
+    log det R − m log w_i), 0 for a block used as is. Args: root_w ``(B, K)``. Returns ``(B,)``."""
+    scaled = 2.0 * m * torch.log(root_w.clamp_min(torch.finfo(root_w.dtype).tiny))
+    return torch.where(root_w > 0, scaled, logdet_r).sum(-1)
+
+
 def _information_form(
     cov: Tensor, jac: Tensor, innov: Tensor, weight: Tensor, noise_chol: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Square-root information update (module docstring).
 
-    Args: cov P ``(B, d, d)``, jac H ``(B, K, m, d)``, innov y ``(B, K, m)`` (0 where
-    unused), weight m_i ``(B, K)``, noise_chol L_R ``(m, m)``.
+    Args: cov P ``(B, d, d)``, jac H ``(B, K, m, d)``, innov √w_i y_i ``(B, K, m)`` (0
+    where unused), weight √w_i ``(B, K)`` (m_i for a plain update: 1 used, 0 unused;
+    a block with √w_i is updated with R / w_i), noise_chol L_R ``(m, m)``.
 
     Returns:
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
@@ -310,7 +362,8 @@ def _information_form(
     nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
     logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
-    return delta, w_t.mT @ w_t, nis, logdet_a + weight.sum(-1) * logdet_r
+    k = weight.shape[-1]
+    return delta, w_t.mT @ w_t, nis, logdet_a + k * logdet_r - removed_logdet(weight, m, logdet_r)
 
 
 def _covariance_form(
@@ -341,7 +394,7 @@ def _covariance_form(
     nis = white_y.pow(2).sum((-1, -2))
     logdet_s = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
-    return delta, new_cov, nis, logdet_s - (k - weight.sum(-1)) * logdet_r
+    return delta, new_cov, nis, logdet_s - removed_logdet(weight, m, logdet_r)
 
 
 def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
@@ -423,9 +476,11 @@ class ExtendedKalmanFilter(nn.Module):
         process_noise: Q, a :class:`~torchekf.noise.Covariance` of the tangent dimension.
         sensors: name → observation model.
         measurement_noise: name → per-block R (same names as ``sensors``).
-        gates: name → p in (0, 1): a χ² outlier gate for that sensor, rejecting a block
+        gates: name → p in (0, 1): a χ² outlier gate for that sensor, acting on a block
             whose d² = yᵀS⁻¹y exceeds the χ²_m quantile of p (e.g. 0.999; see
             :func:`update`).
+        gate_modes: name → ``"reject"`` (default: mask the block) or ``"huber"``
+            (down-weight it by Huber's weight, the robust alternative), for gated sensors.
         checkpoint_every: c ≥ 1 runs the unroll in chunks of c steps with a checkpointed
             backward pass (:func:`torchekf.unroll.scan`): the same values and gradients,
             peak memory of T/c carries plus one chunk instead of all T steps'
@@ -443,6 +498,7 @@ class ExtendedKalmanFilter(nn.Module):
         measurement_noise: Mapping[str, Covariance],
         gates: Mapping[str, float] | None = None,
         *,
+        gate_modes: Mapping[str, str] | None = None,
         checkpoint_every: int | None = None,
     ) -> None:
         super().__init__()
@@ -500,6 +556,16 @@ class ExtendedKalmanFilter(nn.Module):
             self.gates[name] = float(p)
             dof = sensors[name].measurement_dim
             self.gate_thresholds[name] = float(chi2_quantile(float(p), dof))
+        self.gate_modes: dict[str, str] = {name: "reject" for name in self.gates}
+        for name, mode in (gate_modes or {}).items():
+            if name not in self.gates:
+                raise ValueError(
+                    f"gate_modes names {name!r}, which has no gate; gated sensors: "
+                    f"{sorted(self.gates)}"
+                )
+            if mode not in GATE_MODES:
+                raise ValueError(f"gate_modes[{name!r}] must be one of {GATE_MODES}, got {mode!r}")
+            self.gate_modes[name] = mode
 
     def active_gates(self) -> dict[str, float]:
         """Sensor → χ² threshold of the gates in effect (none while ``gating`` is off)."""
@@ -619,6 +685,7 @@ class ExtendedKalmanFilter(nn.Module):
                         return_innovation_cov=return_innovations,
                         form=update_form,
                         gate_threshold=self.active_gates().get(name),
+                        gate_mode=self.gate_modes.get(name, "reject"),
                     )
                 except FilterDivergenceError as err:
                     raise err.at(sensor=name) from None

@@ -67,6 +67,8 @@ from torchekf.filter import (
     block_mahalanobis,
     check_dt,
     cholesky_with_jitter,
+    huber_root_weight,
+    removed_logdet,
     symmetrize,
 )
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
@@ -159,8 +161,9 @@ def _structured_update(
         jac_robot: H_r ``(B, K, m, d_r)``.
         jac_landmark: H_m ``(B, K, m, w)``, or None for a sensor that sees no landmark.
         cols: the measured slots' columns in P_mm ``(B, K·w)`` (with ``jac_landmark``).
-        innov: y ``(B, K, m)`` (0 where unused).
-        weight: 1 for used blocks, 0 else ``(B, K)``.
+        innov: √w_i y_i ``(B, K, m)`` (0 where unused).
+        weight: √w_i ``(B, K)``: 1 for used blocks, 0 else, or Huber's √w_i for a
+            down-weighted block (updated with R / w_i).
         noise_chol: L_R ``(m, m)``.
 
     Returns:
@@ -205,7 +208,7 @@ def _structured_update(
     nis = white_y.pow(2).sum((-1, -2))
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
     logdet = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta_r, delta_m, new, nis, logdet - (k - weight.sum(-1)) * logdet_r
+    return delta_r, delta_m, new, nis, logdet - removed_logdet(weight, m, logdet_r)
 
 
 def _initialise(
@@ -301,6 +304,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         measurement_noise: Mapping[str, Covariance],
         gates: Mapping[str, float] | None = None,
         *,
+        gate_modes: Mapping[str, str] | None = None,
         checkpoint_every: int | None = None,
         first_estimate_jacobians: bool = False,
     ) -> None:
@@ -310,6 +314,7 @@ class EKFSLAM(ExtendedKalmanFilter):
             sensors,
             measurement_noise,
             gates,
+            gate_modes=gate_modes,
             checkpoint_every=checkpoint_every,
         )
         mapping = [name for name, model in sensors.items() if is_mapping_sensor(model)]
@@ -614,16 +619,21 @@ class EKFSLAM(ExtendedKalmanFilter):
             pred, jac, valid = model.predict(mean, index if model.num_landmarks > 1 else None)
         use = used & valid
         gated = torch.zeros_like(use)
+        root_w = use.to(mean.dtype)
         if name in self.active_gates():
             s_blocks = _block_innovation_cov(cov, jac, jac_m, cols, noise_chol)
             d2 = block_mahalanobis(s_blocks, pred, z, use, model)
             gated = use & (d2 > self.active_gates()[name])
-            use = use & ~gated
+            if self.gate_modes[name] == "huber":
+                root_w = root_w * huber_root_weight(d2, gated, self.active_gates()[name])
+            else:
+                use = use & ~gated
+                root_w = use.to(mean.dtype)
         weight = use.to(mean.dtype)
         z = torch.where(use[..., None], z, pred.detach())
         innov = model.measurement_space.local(pred, z) * weight[..., None]
         delta_r, delta_m, cov, nis, logdet = _structured_update(
-            cov, jac, jac_m, cols, innov, weight, noise_chol
+            cov, jac, jac_m, cols, innov * root_w[..., None], root_w, noise_chol
         )
         space = self.motion.state_space
         mean = space.normalize(space.retract(mean, delta_r))
