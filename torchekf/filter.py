@@ -153,7 +153,8 @@ class UpdateResult:
         innovation: y_i = local(h(x⁻), z_i) ``(B, K, m)``; 0 where masked.
         innovation_cov: per-block S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)`` (0 where unused) or None.
         used: the mask that was applied ``(B, K)``.
-        gated: blocks measured but rejected by the χ² gate ``(B, K)``.
+        gated: measured blocks beyond the χ² gate ``(B, K)``: rejected (mode "reject") or
+            down-weighted and still used (mode "huber").
     """
 
     mean: Tensor
@@ -427,7 +428,8 @@ class FilterResult:
         innovations: per sensor ``(B, T, K, m)`` (0 where unused).
         innovation_covs: per sensor per-block S ``(B, T, K, m, m)`` (if requested).
         masks: per sensor, where a measurement was used ``(B, T, K)``.
-        gated: per sensor with a gate, the measured blocks it rejected ``(B, T, K)``.
+        gated: per sensor with a gate, the measured blocks beyond it ``(B, T, K)``
+            (rejected, or with ``gate_mode="huber"`` down-weighted and still in ``masks``).
     """
 
     mean: Tensor

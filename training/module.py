@@ -344,7 +344,7 @@ class EKFLearner(L.LightningModule):
         if true_map is not None:
             out["map_rmse"] = map_rmse(result, true_map)
         for name, gated in result.gated.items():
-            # The share of the measured blocks that the χ² gate rejected.
+            # The share of the measured blocks beyond the χ² gate (rejected or down-weighted).
             measured = gated | result.masks[name]
             out[f"gated_{name}"] = (gated.sum() / measured.sum().clamp_min(1)).item()
         return out
