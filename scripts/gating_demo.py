@@ -12,7 +12,7 @@ the learned filter's gate acts on (rejects or down-weights) and how many clean b
 
     python scripts/gating_demo.py [--config configs/diffdrive_camera.yaml] [--sensor camera]
         [--fraction 0.01] [--scale 10] [--gate 0.999] [--num-sequences 256] [--num-steps 200]
-        [--runs none,reject,huber]
+        [--runs none,reject,huber] [--statistic predicted|leave_one_out]
 """
 
 from __future__ import annotations
@@ -56,6 +56,12 @@ def main() -> None:
     parser.add_argument(
         "--runs", default="none,reject,huber", help="comma-separated: none, reject, huber"
     )
+    parser.add_argument(
+        "--statistic",
+        default="predicted",
+        choices=["predicted", "leave_one_out"],
+        help="the gate's d²: against the block's own S, or against the step's other blocks",
+    )
     args = parser.parse_args()
     runs = args.runs.split(",")
     if not runs or set(runs) - {"none", "reject", "huber"}:
@@ -76,7 +82,7 @@ def main() -> None:
     print(
         f"{Path(args.config).name}: {sim['num_sequences']} × {sim['num_steps']} sequences, "
         f"{100 * args.fraction:g} % of the {args.sensor} blocks replaced by {args.scale:g}σ "
-        f"outliers; gate p = {args.gate}"
+        f"outliers; gate p = {args.gate}, statistic {args.statistic}"
     )
     for mode in runs:
         gated = mode != "none"
@@ -84,6 +90,7 @@ def main() -> None:
         if gated:
             config["model"]["filter"]["sensors"][args.sensor]["gate"] = args.gate
             config["model"]["filter"]["sensors"][args.sensor]["gate_mode"] = mode
+            config["model"]["filter"]["sensors"][args.sensor]["gate_statistic"] = args.statistic
             config["model"]["gate_from_epoch"] = "converged"
             config["trainer"]["max_epochs"] = 20
         with tempfile.TemporaryDirectory() as tmp:

@@ -66,12 +66,15 @@ __all__ = [
     "check_dt",
     "cholesky_with_jitter",
     "huber_root_weight",
+    "leave_one_out_mahalanobis",
     "removed_logdet",
     "symmetrize",
     "GATE_MODES",
+    "GATE_STATISTICS",
 ]
 
 GATE_MODES = ("reject", "huber")
+GATE_STATISTICS = ("predicted", "leave_one_out")
 
 
 def symmetrize(mat: Tensor) -> Tensor:
@@ -181,6 +184,7 @@ def update(
     form: str = "auto",
     gate_threshold: float | None = None,
     gate_mode: str = "reject",
+    gate_statistic: str = "predicted",
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
 
@@ -217,6 +221,9 @@ def update(
         gate_threshold: γ, e.g. the χ²_m quantile of a gate probability; None: no gate.
         gate_mode: what the gate does with a block beyond γ: ``"reject"`` (mask it) or
             ``"huber"`` (down-weight it by w_i, above).
+        gate_statistic: the d_i² the gate compares with γ: ``"predicted"`` (against
+            S_i, above) or ``"leave_one_out"`` (against the update by the step's other
+            blocks, :func:`leave_one_out_mahalanobis`; one more update's cost).
 
     Returns:
         :class:`UpdateResult`.
@@ -225,6 +232,8 @@ def update(
         raise ValueError(f"form must be 'auto', 'information' or 'covariance', got {form!r}")
     if gate_mode not in GATE_MODES:
         raise ValueError(f"gate_mode must be one of {GATE_MODES}, got {gate_mode!r}")
+    if gate_statistic not in GATE_STATISTICS:
+        raise ValueError(f"gate_statistic must be one of {GATE_STATISTICS}, got {gate_statistic!r}")
     batch = mean.shape[0]
     d = model.state_space.tangent_dim
     _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
@@ -250,10 +259,18 @@ def update(
     used = valid & present
     gated = torch.zeros_like(used)
     root_w = used.to(mean.dtype)
+    use_covariance = form == "covariance" or (
+        form == "auto" and used.shape[1] * model.measurement_dim < d
+    )
+    solve = _covariance_form if use_covariance else _information_form
     if gate_threshold is not None:
         r = noise_chol @ noise_chol.mT
         s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac) + r
         distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
+        if gate_statistic == "leave_one_out":
+            distance = _leave_one_out_distance(
+                solve, cov, jac, pred, measurement, used, model, noise_chol, distance
+            )
         gated = used & (distance > gate_threshold)
         if gate_mode == "huber":
             root_w = root_w * huber_root_weight(distance, gated, gate_threshold)
@@ -267,8 +284,6 @@ def update(
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
     count = weight.sum(-1) * m
-    use_covariance = form == "covariance" or (form == "auto" and innov.shape[1] * m < d)
-    solve = _covariance_form if use_covariance else _information_form
     new_delta, new_cov, nis, logdet_s = solve(
         cov, jac, innov * root_w[..., None], root_w, noise_chol
     )
@@ -307,6 +322,48 @@ def block_mahalanobis(
     chol, _ = torch.linalg.cholesky_ex(symmetrize(s_blocks))
     white = torch.linalg.solve_triangular(chol, y[..., None], upper=False)[..., 0]
     return torch.where(used, white.pow(2).sum(-1), 0.0)
+
+
+@torch.no_grad()
+def _leave_one_out_distance(
+    solve, cov, jac, pred, measurement, used, model, noise_chol, predicted
+) -> Tensor:
+    """:func:`leave_one_out_mahalanobis` for :func:`update`'s blocks (detached)."""
+    weight = used.to(cov.dtype)
+    z = torch.where(used[..., None], measurement, pred)
+    y = model.measurement_space.local(pred, z) * weight[..., None]
+    delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol)
+    residual = y - torch.einsum("bkmd,bd->bkm", jac, delta)
+    hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, post_cov, jac)
+    return leave_one_out_mahalanobis(residual, noise_chol @ noise_chol.mT - hph, used, predicted)
+
+
+@torch.no_grad()
+def leave_one_out_mahalanobis(
+    residual: Tensor, residual_cov: Tensor, used: Tensor, predicted: Tensor
+) -> Tensor:
+    """d_i² of each block against the update with all the *other* blocks of the step.
+
+    With the joint update by every used block (δ, P⁺), block i's post-fit residual
+    r_i = y_i − H_i δ has covariance C_i = R − H_i P⁺ H_iᵀ, and r_iᵀ C_i⁻¹ r_i equals
+    e_iᵀ S_{−i}⁻¹ e_i, the Mahalanobis distance of block i from the prediction of the
+    update without it (e_i its residual, S_{−i} = H_i P_{−i} H_iᵀ + R; since
+    r_i = R S_{−i}⁻¹ e_i and C_i = R S_{−i}⁻¹ R). The other blocks pin down the state
+    that the prior left uncertain, so an outlier hidden in a large S_i stands out.
+
+    Args:
+        residual: r_i ``(B, K, m)``. residual_cov: C_i ``(B, K, m, m)``.
+        used: ``(B, K)``. predicted: the prior d_i² ``(B, K)``, kept where C_i cannot
+            be factored.
+
+    Returns:
+        ``(B, K)``, 0 where unused.
+    """
+    chol, info = torch.linalg.cholesky_ex(symmetrize(residual_cov))
+    white = torch.linalg.solve_triangular(chol, residual[..., None], upper=False)[..., 0]
+    loo = white.pow(2).sum(-1)
+    good = (info == 0) & torch.isfinite(loo)
+    return torch.where(used, torch.where(good, loo, predicted), 0.0)
 
 
 @torch.no_grad()
@@ -443,6 +500,22 @@ class FilterResult:
     gated: dict[str, Tensor] = field(default_factory=dict)
 
 
+def _per_gate(
+    what: str, given: Mapping[str, str] | None, gates: Mapping[str, float], allowed: tuple
+) -> dict[str, str]:
+    """A per-gated-sensor choice among ``allowed`` (the first is the default)."""
+    out = {name: allowed[0] for name in gates}
+    for name, value in (given or {}).items():
+        if name not in gates:
+            raise ValueError(
+                f"{what} names {name!r}, which has no gate; gated sensors: {sorted(gates)}"
+            )
+        if value not in allowed:
+            raise ValueError(f"{what}[{name!r}] must be one of {allowed}, got {value!r}")
+        out[name] = value
+    return out
+
+
 def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
     if not isinstance(t, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
@@ -483,6 +556,9 @@ class ExtendedKalmanFilter(nn.Module):
             :func:`update`).
         gate_modes: name → ``"reject"`` (default: mask the block) or ``"huber"``
             (down-weight it by Huber's weight, the robust alternative), for gated sensors.
+        gate_statistics: name → ``"predicted"`` (default: d² against the block's own S)
+            or ``"leave_one_out"`` (against the update by the step's other blocks), for
+            gated sensors.
         checkpoint_every: c ≥ 1 runs the unroll in chunks of c steps with a checkpointed
             backward pass (:func:`torchekf.unroll.scan`): the same values and gradients,
             peak memory of T/c carries plus one chunk instead of all T steps'
@@ -501,6 +577,7 @@ class ExtendedKalmanFilter(nn.Module):
         gates: Mapping[str, float] | None = None,
         *,
         gate_modes: Mapping[str, str] | None = None,
+        gate_statistics: Mapping[str, str] | None = None,
         checkpoint_every: int | None = None,
     ) -> None:
         super().__init__()
@@ -558,16 +635,10 @@ class ExtendedKalmanFilter(nn.Module):
             self.gates[name] = float(p)
             dof = sensors[name].measurement_dim
             self.gate_thresholds[name] = float(chi2_quantile(float(p), dof))
-        self.gate_modes: dict[str, str] = {name: "reject" for name in self.gates}
-        for name, mode in (gate_modes or {}).items():
-            if name not in self.gates:
-                raise ValueError(
-                    f"gate_modes names {name!r}, which has no gate; gated sensors: "
-                    f"{sorted(self.gates)}"
-                )
-            if mode not in GATE_MODES:
-                raise ValueError(f"gate_modes[{name!r}] must be one of {GATE_MODES}, got {mode!r}")
-            self.gate_modes[name] = mode
+        self.gate_modes = _per_gate("gate_modes", gate_modes, self.gates, GATE_MODES)
+        self.gate_statistics = _per_gate(
+            "gate_statistics", gate_statistics, self.gates, GATE_STATISTICS
+        )
 
     def active_gates(self) -> dict[str, float]:
         """Sensor → χ² threshold of the gates in effect (none while ``gating`` is off)."""
@@ -688,6 +759,7 @@ class ExtendedKalmanFilter(nn.Module):
                         form=update_form,
                         gate_threshold=self.active_gates().get(name),
                         gate_mode=self.gate_modes.get(name, "reject"),
+                        gate_statistic=self.gate_statistics.get(name, "predicted"),
                     )
                 except FilterDivergenceError as err:
                     raise err.at(sensor=name) from None

@@ -68,6 +68,7 @@ from torchekf.filter import (
     check_dt,
     cholesky_with_jitter,
     huber_root_weight,
+    leave_one_out_mahalanobis,
     removed_logdet,
     symmetrize,
 )
@@ -305,6 +306,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         gates: Mapping[str, float] | None = None,
         *,
         gate_modes: Mapping[str, str] | None = None,
+        gate_statistics: Mapping[str, str] | None = None,
         checkpoint_every: int | None = None,
         first_estimate_jacobians: bool = False,
     ) -> None:
@@ -315,6 +317,7 @@ class EKFSLAM(ExtendedKalmanFilter):
             measurement_noise,
             gates,
             gate_modes=gate_modes,
+            gate_statistics=gate_statistics,
             checkpoint_every=checkpoint_every,
         )
         mapping = [name for name, model in sensors.items() if is_mapping_sensor(model)]
@@ -623,6 +626,8 @@ class EKFSLAM(ExtendedKalmanFilter):
         if name in self.active_gates():
             s_blocks = _block_innovation_cov(cov, jac, jac_m, cols, noise_chol)
             d2 = block_mahalanobis(s_blocks, pred, z, use, model)
+            if self.gate_statistics[name] == "leave_one_out":
+                d2 = _leave_one_out(cov, jac, jac_m, cols, pred, z, use, model, noise_chol, d2)
             gated = use & (d2 > self.active_gates()[name])
             if self.gate_modes[name] == "huber":
                 root_w = root_w * huber_root_weight(d2, gated, self.active_gates()[name])
@@ -644,6 +649,38 @@ class EKFSLAM(ExtendedKalmanFilter):
         ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
         gated = _scatter_blocks(gated, index, measurement.shape[1])
         return mean, landmarks, cov, (ll, nis, count, gated)
+
+
+@torch.no_grad()
+def _leave_one_out(
+    cov: Sequence[Tensor],
+    jac_robot: Tensor,
+    jac_landmark: Tensor | None,
+    cols: Tensor | None,
+    pred: Tensor,
+    measurement: Tensor,
+    used: Tensor,
+    model: ObservationModel,
+    noise_chol: Tensor,
+    predicted: Tensor,
+) -> Tensor:
+    """Each block's d² against the structured update by the step's other blocks
+    (:func:`~torchekf.filter.leave_one_out_mahalanobis`; arguments as
+    :func:`_structured_update`, ``predicted`` the prior d²)."""
+    weight = used.to(pred.dtype)
+    z = torch.where(used[..., None], measurement, pred)
+    y = model.measurement_space.local(pred, z) * weight[..., None]
+    delta_r, delta_m, post, _, _ = _structured_update(
+        tuple(cov), jac_robot, jac_landmark, cols, y, weight, noise_chol
+    )
+    residual = y - torch.einsum("bkmd,bd->bkm", jac_robot, delta_r)
+    if jac_landmark is not None:
+        moved = torch.gather(delta_m, 1, cols).reshape(*used.shape, jac_landmark.shape[-1])
+        residual = residual - torch.einsum("bkmw,bkw->bkm", jac_landmark, moved)
+    s_post = _block_innovation_cov(post, jac_robot, jac_landmark, cols, noise_chol)
+    r = noise_chol @ noise_chol.mT
+    # H P⁺ Hᵀ + R from the helper, so C = R − H P⁺ Hᵀ = 2R − that.
+    return leave_one_out_mahalanobis(residual, 2.0 * r - s_post, used, predicted)
 
 
 def _block_innovation_cov(

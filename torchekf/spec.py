@@ -39,7 +39,7 @@ import torch
 
 from torchekf.arguments import constructor_arguments
 from torchekf.extrinsics import EXAMPLE_URDF, check_transform, extrinsic_from_urdf
-from torchekf.filter import GATE_MODES, ExtendedKalmanFilter, check_dt
+from torchekf.filter import GATE_MODES, GATE_STATISTICS, ExtendedKalmanFilter, check_dt
 from torchekf.models import MotionModel, ObservationModel
 from torchekf.noise import covariance_from_spec
 from torchekf.slam import EKFSLAM, is_mapping_sensor
@@ -226,10 +226,15 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
     )
     if not isinstance(spec["sensors"], dict) or not spec["sensors"]:
         raise ConfigError("filter.sensors must be a non-empty mapping name -> {model, noise}")
-    sensors, noises, gates, modes = {}, {}, {}, {}
+    sensors, noises, gates, modes, statistics = {}, {}, {}, {}, {}
     for name, sensor in spec["sensors"].items():
         path = f"filter.sensors.{name}"
-        check_keys(sensor, path, {"model", "noise", "gate", "gate_mode"}, {"model", "noise"})
+        check_keys(
+            sensor,
+            path,
+            {"model", "noise", "gate", "gate_mode", "gate_statistic"},
+            {"model", "noise"},
+        )
         model = _build_model(
             sensor["model"],
             f"{path}.model",
@@ -242,14 +247,17 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         noises[name] = covariance_from_spec(sensor["noise"], model.measurement_dim, f"{path}.noise")
         if sensor.get("gate") is not None:
             gates[name] = sensor["gate"]
-        if sensor.get("gate_mode") is not None:
+        for key, allowed, chosen in (
+            ("gate_mode", GATE_MODES, modes),
+            ("gate_statistic", GATE_STATISTICS, statistics),
+        ):
+            if sensor.get(key) is None:
+                continue
             if sensor.get("gate") is None:
-                raise ConfigError(f"{path}.gate_mode is given without {path}.gate (a probability)")
-            if sensor["gate_mode"] not in GATE_MODES:
-                raise ConfigError(
-                    f"{path}.gate_mode must be one of {GATE_MODES}, got {sensor['gate_mode']!r}"
-                )
-            modes[name] = sensor["gate_mode"]
+                raise ConfigError(f"{path}.{key} is given without {path}.gate (a probability)")
+            if sensor[key] not in allowed:
+                raise ConfigError(f"{path}.{key} must be one of {allowed}, got {sensor[key]!r}")
+            chosen[name] = sensor[key]
     every = spec.get("checkpoint_every")
     if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
         raise ConfigError(f"filter.checkpoint_every must be an integer >= 1 or null, got {every!r}")
@@ -268,6 +276,7 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
                 noises,
                 gates,
                 gate_modes=modes,
+                gate_statistics=statistics,
                 checkpoint_every=every,
             )
         except ValueError as err:
@@ -282,6 +291,7 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
             noises,
             gates,
             gate_modes=modes,
+            gate_statistics=statistics,
             checkpoint_every=every,
             **options,
         )
@@ -319,6 +329,8 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
         out["sensors"][name]["gate"] = gate
         if ekf.gate_modes[name] != "reject":
             out["sensors"][name]["gate_mode"] = ekf.gate_modes[name]
+        if ekf.gate_statistics[name] != "predicted":
+            out["sensors"][name]["gate_statistic"] = ekf.gate_statistics[name]
     if ekf.checkpoint_every is not None:
         out["checkpoint_every"] = ekf.checkpoint_every
     if isinstance(ekf, EKFSLAM):
