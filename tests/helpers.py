@@ -128,8 +128,11 @@ def pr_other_columns() -> list[int]:
 def quiet_fit(config: Path, tmp_path: Path, *extra: str):
     """``python -m training fit --config config`` into ``tmp_path`` without progress bar or
     model summary, exporting to ``tmp_path/learned.yaml``; ``extra`` are more CLI args.
-    The end-of-fit standard errors (a Hessian: minutes on the larger scenarios) are off
-    unless ``extra`` turns them on (``--model.standard_errors true``).
+    The end-of-fit standard errors (a Hessian: minutes on the larger scenarios) and
+    pictures (tens of seconds: a trajectory with ellipses per held-out sequence) are off
+    unless ``extra`` turns them on (``--model.standard_errors true``,
+    ``--model.plots true``); tests/test_fisher.py, tests/test_plots.py and
+    tests/test_training_outputs.py check those.
     Returns the LightningCLI."""
     from training.cli import cli_main
 
@@ -146,6 +149,8 @@ def quiet_fit(config: Path, tmp_path: Path, *extra: str):
         "--model.export_path",
         str(tmp_path / "learned.yaml"),
         "--model.standard_errors",
+        "false",
+        "--model.plots",
         "false",
         *extra,
     ]

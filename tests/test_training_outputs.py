@@ -25,6 +25,7 @@ def fit(tmp_path_factory):
         "--trainer.max_epochs", "3",
         "--model.export_formats", "[robot_localization, tum]",
         "--model.standard_errors", "true",
+        "--model.plots", "true",
     )  # fmt: skip
     return root, cli
 
