@@ -5,13 +5,15 @@ noise that outliers otherwise inflate."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import yaml
 from helpers import CONFIG_DIR, camera_filter, quiet_fit
 
 from torchekf.chi2 import chi2_quantile
-from torchekf.filter import ExtendedKalmanFilter
+from torchekf.filter import ExtendedKalmanFilter, predict
 from torchekf.sim import simulate, smooth_controls
 from torchekf.spec import build_filter, filter_spec
 
@@ -104,24 +106,59 @@ def test_simulated_outliers_are_jumps_of_the_stated_size():
     assert torch.equal(data["meas_camera"][same], clean["meas_camera"][same])
 
 
-def test_the_gate_is_exactly_a_mask_in_values_and_gradients():
+def trimmed_terms(ekf, gamma, data, reference, gated):
+    """−½ Σ (γ + log det S_i + m log 2π) over the gated blocks, S_i = H_i P⁻ H_iᵀ + R from
+    the masked reference run's filtered belief, predicted again here (differentiable)."""
+    sensor, r = ekf.sensors["camera"], ekf.measurement_noise["camera"].matrix()
+    q = ekf.process_noise.matrix()
+    total = torch.zeros(())
+    for b, t in {(int(b), int(t)) for b, t, _ in gated.nonzero()}:
+        if t == 0:
+            mean, cov = data["initial_mean"][b : b + 1], data["initial_cov"][b : b + 1]
+        else:
+            mean, cov = reference.mean[b : b + 1, t - 1], reference.cov[b : b + 1, t - 1]
+        mean, cov = predict(mean, cov, ekf.motion, q, data["controls"][b : b + 1, t], 0.1)
+        _, jac = sensor.jacobian(mean)
+        for k in gated[b, t].nonzero()[:, 0].tolist():
+            s = jac[0, k] @ cov[0] @ jac[0, k].T + r
+            total = total - 0.5 * (gamma + torch.logdet(s) + 3 * math.log(2 * math.pi))
+    return total
+
+
+def test_the_gate_masks_the_state_update_and_charges_the_trimmed_likelihood():
+    """Mean and covariance are those of the ungated filter with the gated blocks masked
+    (1e-12, values and state gradients); the log-likelihood adds each gated block's term
+    at the gate, −½ (γ + log det S_i + m log 2π), in value and gradient (1e-10)."""
     ekf, plain = gated_camera(), gated_camera(None)
     data = data_with_outliers(ekf, batch=8, steps=30, fraction=0.05)
     result = run(ekf, data)
-    keep = data["mask_camera"] & ~result.gated["camera"]
-    assert result.gated["camera"].any()
+    gated = result.gated["camera"]
+    keep = data["mask_camera"] & ~gated
+    assert gated.sum() >= 5
     reference = run(plain, data, keep)
-    for name in ("mean", "cov", "log_likelihood", "nis", "count"):
+    for name in ("mean", "cov", "nis", "count"):
         torch.testing.assert_close(
             getattr(result, name), getattr(reference, name), rtol=0, atol=1e-12
         )
-    grads = []
-    for model, out in ((ekf, result), (plain, reference)):
-        model.zero_grad()
-        out.log_likelihood.sum().backward()
-        grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
-    for name, grad in grads[0].items():
-        torch.testing.assert_close(grad, grads[1][name], rtol=1e-12, atol=1e-12)
+    trimmed = trimmed_terms(plain, ekf.gate_thresholds["camera"], data, reference, gated)
+    torch.testing.assert_close(
+        result.log_likelihood.sum(),
+        reference.log_likelihood.sum() + trimmed,
+        rtol=1e-12,
+        atol=1e-10,
+    )
+    for loss in ("state", "likelihood"):
+        grads = []
+        for model, out, extra in ((ekf, result, 0.0), (plain, reference, trimmed)):
+            model.zero_grad()
+            if loss == "state":
+                value = out.mean.sum() + out.cov.sum()
+            else:
+                value = out.log_likelihood.sum() + extra
+            value.backward(retain_graph=True)
+            grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
+        for name, grad in grads[0].items():
+            torch.testing.assert_close(grad, grads[1][name], rtol=1e-10, atol=1e-10)
 
 
 def test_the_gate_threshold_is_the_chi2_quantile_and_round_trips_through_specs():
@@ -171,10 +208,12 @@ def test_slam_gate_rejects_outliers_and_is_a_mask():
     assert (result.gated["s"] & hits).sum() / hits.sum() >= 0.99
     clean = result.masks["s"].sum() + (result.gated["s"] & ~hits).sum()
     assert (result.gated["s"] & ~hits).sum() / clean <= 0.01
-    for name in ("mean", "cov", "log_likelihood", "landmarks"):
+    for name in ("mean", "cov", "landmarks"):
         torch.testing.assert_close(
             getattr(result, name), getattr(reference, name), rtol=0, atol=1e-12
         )
+    # The gated blocks are charged −½ (γ + log det S_i + m log 2π): never a gain.
+    assert (result.log_likelihood.sum(1) < reference.log_likelihood.sum(1)).all()
 
 
 @pytest.mark.parametrize("gate", [None, GATE])

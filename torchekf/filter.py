@@ -69,6 +69,7 @@ __all__ = [
     "leave_one_out_mahalanobis",
     "removed_logdet",
     "symmetrize",
+    "trimmed_log_likelihood",
     "GATE_MODES",
     "GATE_STATISTICS",
 ]
@@ -191,9 +192,11 @@ def update(
     See the module docstring for the equations. With ``gate_threshold`` γ, a measured
     block whose squared Mahalanobis distance d_i² = y_iᵀ S_i⁻¹ y_i (S_i = H_i P⁻ H_iᵀ + R,
     the block's own innovation covariance) exceeds γ is an outlier: it is masked like a
-    missing measurement and reported in ``gated``. The decision is taken on detached
-    values (it is not differentiable; the gradient is that of the update with those
-    blocks left out).
+    missing measurement and reported in ``gated``; the log-likelihood charges it the term
+    of a block at the gate, −½ (γ + log det S_i + m log 2π)
+    (:func:`trimmed_log_likelihood`), so that rejecting never pays. The decision is taken
+    on detached values (it is not differentiable; mean and covariance are those of the
+    update with those blocks left out, the gradient that of the trimmed likelihood).
 
     With ``gate_mode="huber"`` such a block is kept but down-weighted by Huber's weight
     w_i = min(1, √γ / d_i): its noise is inflated, R → R / w_i, so that its pull on the
@@ -259,6 +262,7 @@ def update(
     used = valid & present
     gated = torch.zeros_like(used)
     root_w = used.to(mean.dtype)
+    trimmed = None
     use_covariance = form == "covariance" or (
         form == "auto" and used.shape[1] * model.measurement_dim < d
     )
@@ -277,6 +281,7 @@ def update(
         else:
             used = used & ~gated
             root_w = used.to(mean.dtype)
+            trimmed = trimmed_log_likelihood(s_blocks, gated, gate_threshold)
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
@@ -289,6 +294,8 @@ def update(
     )
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
+    if trimmed is not None:
+        log_lik = log_lik + trimmed
 
     innov_cov = None
     if return_innovation_cov:
@@ -364,6 +371,35 @@ def leave_one_out_mahalanobis(
     loo = white.pow(2).sum(-1)
     good = (info == 0) & torch.isfinite(loo)
     return torch.where(used, torch.where(good, loo, predicted), 0.0)
+
+
+def trimmed_log_likelihood(s_blocks: Tensor, rejected: Tensor, threshold: float) -> Tensor:
+    """What the rejected blocks add to the log-likelihood: each the term of a block *at*
+    the gate, −½ (γ + log det S_i + m log 2π).
+
+    A rejected block is not free: without this term, masking it would drop its cost from
+    the objective, and training could lower the NLL by making clean blocks look like
+    outliers (measured: a camera fit escaped to f_x +22 % with 90 % of the clean blocks
+    rejected). With it each block costs −½ (min(d_i², γ) + log det S_i + m log 2π), the
+    truncated-quadratic (trimmed) loss of robust statistics, which is continuous where a
+    block crosses the gate (up to the blocks' correlation through the shared state).
+    The gradient flows through log det S_i.
+
+    Args:
+        s_blocks: the blocks' own S_i = H_i P⁻ H_iᵀ + R ``(B, K, m, m)``.
+        rejected: ``(B, K)``.
+        threshold: γ.
+
+    Returns:
+        ``(B,)``.
+    """
+    m = s_blocks.shape[-1]
+    eye = torch.eye(m, dtype=s_blocks.dtype, device=s_blocks.device)
+    # Identity where not rejected, so no unused block's values reach the gradient.
+    safe = torch.where(rejected[..., None, None], symmetrize(s_blocks), eye)
+    logdet = 2.0 * torch.log(torch.linalg.cholesky_ex(safe)[0].diagonal(dim1=-2, dim2=-1)).sum(-1)
+    per_block = threshold + logdet + m * math.log(2.0 * math.pi)
+    return -0.5 * torch.where(rejected, per_block, 0.0).sum(-1)
 
 
 @torch.no_grad()

@@ -71,6 +71,7 @@ from torchekf.filter import (
     leave_one_out_mahalanobis,
     removed_logdet,
     symmetrize,
+    trimmed_log_likelihood,
 )
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.models.landmark import LandmarkSensor
@@ -623,6 +624,7 @@ class EKFSLAM(ExtendedKalmanFilter):
         use = used & valid
         gated = torch.zeros_like(use)
         root_w = use.to(mean.dtype)
+        trimmed = None
         if name in self.active_gates():
             s_blocks = _block_innovation_cov(cov, jac, jac_m, cols, noise_chol)
             d2 = block_mahalanobis(s_blocks, pred, z, use, model)
@@ -634,6 +636,7 @@ class EKFSLAM(ExtendedKalmanFilter):
             else:
                 use = use & ~gated
                 root_w = use.to(mean.dtype)
+                trimmed = trimmed_log_likelihood(s_blocks, gated, self.active_gates()[name])
         weight = use.to(mean.dtype)
         z = torch.where(use[..., None], z, pred.detach())
         innov = model.measurement_space.local(pred, z) * weight[..., None]
@@ -647,6 +650,8 @@ class EKFSLAM(ExtendedKalmanFilter):
         landmarks = torch.cat((landmarks[:, : moved.shape[1]] + moved, rest), 1)
         count = weight.sum(-1) * innov.shape[-1]
         ll = -0.5 * (nis + logdet + count * math.log(2.0 * math.pi))
+        if trimmed is not None:
+            ll = ll + trimmed
         gated = _scatter_blocks(gated, index, measurement.shape[1])
         return mean, landmarks, cov, (ll, nis, count, gated)
 
