@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -184,17 +183,6 @@ class EKFLearner(L.LightningModule):
         elif gate_from_epoch < 0:
             raise ConfigError(f"gate_from_epoch must be >= 0, got {gate_from_epoch}")
         self.gate_from_epoch = gate_from_epoch
-        loo = sorted(n for n, s in self.ekf.gate_statistics.items() if s == "leave_one_out")
-        if loo:
-            # Measured on the camera scenario: the fit escaped to f_x +22 % with 90 % of
-            # the clean blocks rejected (a masked block leaves the NLL, so rejection pays).
-            warnings.warn(
-                f"gate_statistic: leave_one_out on {loo} is for filtering; in training it "
-                "can reward rejecting clean blocks (the camera fit diverged, README "
-                "'Outlier gating'): train with the predicted statistic",
-                UserWarning,
-                stacklevel=2,
-            )
         # With gate_from_epoch "converged": the epoch from which the gates act (None: not yet).
         self._gates_from: int | None = None
         self.consistency_level = float(consistency_level)
