@@ -17,23 +17,3 @@ def float64_default():
     yield
     torch.set_default_dtype(previous)
 
-
-# The longest files (seconds on 2 cores, one thread: reduced learning runs) go first, so
-# that the two xdist workers (a file each at a time) finish together.
-_SLOW_FIRST = (
-    "test_scenario_quadrotor_imu_gps.py",
-    "test_scenario_se3_stereo.py",
-    "test_training.py",
-    "test_float32_long_runs.py",
-    "test_float32_training.py",
-    "test_scenarios_planar.py",
-    "test_gating.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    def rank(item):
-        name = item.path.name
-        return _SLOW_FIRST.index(name) if name in _SLOW_FIRST else len(_SLOW_FIRST)
-
-    items.sort(key=rank)
