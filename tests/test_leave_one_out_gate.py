@@ -15,14 +15,12 @@ import pytest
 import torch
 import yaml
 from helpers import CONFIG_DIR
-from test_robust_gate import linear_sensor
-from test_slam import data_for, filters, run
+from test_robust_gate import known_map_and_slam_with_outliers, linear_sensor
 
 from torchekf.chi2 import chi2_quantile
 from torchekf.filter import ExtendedKalmanFilter, _information_form, _leave_one_out_distance, update
 from torchekf.io import run_on_data
 from torchekf.sim import simulate_from_spec
-from torchekf.slam import EKFSLAM
 from torchekf.spec import ConfigError, build_filter, filter_spec
 
 
@@ -86,29 +84,8 @@ def test_leave_one_out_gate_finds_the_camera_outliers_the_predicted_one_misses()
 
 
 def test_slam_leave_one_out_equals_the_known_map_filter():
-    known, slam, truth = filters("camera", 12)
-    data = data_for(known, batch=4, steps=40)
-    gen = torch.Generator().manual_seed(3)
-    hits = data["mask_s"] & (torch.rand(data["mask_s"].shape, generator=gen) < 0.05)
-    chol = known.measurement_noise["s"].cholesky().detach()
-    jump = torch.nn.functional.normalize(torch.randn(*data["meas_s"].shape, generator=gen), dim=-1)
-    data["meas_s"] = torch.where(
-        hits[..., None], data["meas_s"] + 10.0 * jump @ chol.mT, data["meas_s"]
-    )
-    parts = (known.motion, known.process_noise)
     options = dict(gates={"s": 0.999}, gate_statistics={"s": "leave_one_out"})
-    known_g = ExtendedKalmanFilter(
-        *parts, dict(known.sensors), dict(known.measurement_noise), **options
-    )
-    slam_g = EKFSLAM(*parts, dict(slam.sensors), dict(slam.measurement_noise), **options)
-    batch = data["controls"].shape[0]
-    slam_out = run(
-        slam_g,
-        data,
-        initial_landmarks=truth.expand(batch, -1, -1),
-        initial_active=torch.ones(batch, 12, dtype=torch.bool),
-    )
-    reference = run(known_g, data)
+    slam_out, reference, _, hits, _ = known_map_and_slam_with_outliers(options, 10.0)
     assert (reference.gated["s"] & hits).sum() >= 5
     assert torch.equal(slam_out.gated["s"], reference.gated["s"])
     for name in ("mean", "cov", "log_likelihood"):

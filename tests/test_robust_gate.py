@@ -122,31 +122,43 @@ def test_huber_influence_is_bounded_by_its_scalar_limit():
     assert not inside.gated.any()
 
 
-def test_slam_huber_equals_the_known_map_filter_huber():
-    """With every slot known exactly, EKF-SLAM's structured Huber update is the EKF's."""
+def known_map_and_slam_with_outliers(options: dict, jump_scale: float):
+    """The camera filters of tests/test_slam.py with gate ``options`` ({gates, gate_modes,
+    gate_statistics}), 5 % of the blocks moved by ``jump_scale`` σ_R; SLAM starts with
+    every slot known exactly. Returns (SLAM result, known-map EKF result, data, hits,
+    the known-map filter's parts)."""
     known, slam, truth = filters("camera", 12)
     data = data_for(known, batch=4, steps=40)
     gen = torch.Generator().manual_seed(3)
     hits = data["mask_s"] & (torch.rand(data["mask_s"].shape, generator=gen) < 0.05)
     chol = known.measurement_noise["s"].cholesky().detach()
-    jump = 30.0 * torch.nn.functional.normalize(
+    jump = jump_scale * torch.nn.functional.normalize(
         torch.randn(*data["meas_s"].shape, generator=gen), dim=-1
     )
     data["meas_s"] = torch.where(hits[..., None], data["meas_s"] + jump @ chol.mT, data["meas_s"])
-    parts = (known.motion, known.process_noise)
-    robust = dict(gates={"s": 0.999}, gate_modes={"s": "huber"})
-    known_h = ExtendedKalmanFilter(
-        *parts, dict(known.sensors), dict(known.measurement_noise), **robust
+    parts = (known.motion, known.process_noise, dict(known.sensors), dict(known.measurement_noise))
+    known_g = ExtendedKalmanFilter(*parts, **options)
+    slam_g = EKFSLAM(
+        known.motion,
+        known.process_noise,
+        dict(slam.sensors),
+        dict(slam.measurement_noise),
+        **options,
     )
-    slam_h = EKFSLAM(*parts, dict(slam.sensors), dict(slam.measurement_noise), **robust)
     batch = data["controls"].shape[0]
     slam_out = run(
-        slam_h,
+        slam_g,
         data,
         initial_landmarks=truth.expand(batch, -1, -1),
         initial_active=torch.ones(batch, 12, dtype=torch.bool),
     )
-    reference = run(known_h, data)
+    return slam_out, run(known_g, data), data, hits, parts
+
+
+def test_slam_huber_equals_the_known_map_filter_huber():
+    """With every slot known exactly, EKF-SLAM's structured Huber update is the EKF's."""
+    robust = dict(gates={"s": 0.999}, gate_modes={"s": "huber"})
+    slam_out, reference, data, _, parts = known_map_and_slam_with_outliers(robust, 30.0)
     assert reference.gated["s"].sum() >= 10
     assert torch.equal(slam_out.gated["s"], reference.gated["s"])
     for name in ("mean", "cov", "log_likelihood", "nis"):
@@ -154,10 +166,7 @@ def test_slam_huber_equals_the_known_map_filter_huber():
             getattr(slam_out, name), getattr(reference, name), rtol=0, atol=1e-9
         )
     # Down-weighting is not rejecting: the rejecting gate gives another result.
-    rejecting = ExtendedKalmanFilter(
-        *parts, dict(known.sensors), dict(known.measurement_noise), gates={"s": 0.999}
-    )
-    other = run(rejecting, data)
+    other = run(ExtendedKalmanFilter(*parts, gates={"s": 0.999}), data)
     assert (other.mean - reference.mean).abs().max() > 1e-3
 
 

@@ -262,6 +262,8 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
     if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
         raise ConfigError(f"filter.checkpoint_every must be an integer >= 1 or null, got {every!r}")
     options = spec.get("slam")
+    parts = (motion, process_noise, sensors, noises, gates)
+    keywords = dict(gate_modes=modes, gate_statistics=statistics, checkpoint_every=every)
     if not any(is_mapping_sensor(model) for model in sensors.values()):
         if options is not None:
             raise ConfigError(
@@ -269,32 +271,13 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
                 "landmarks: null and num_landmarks)"
             )
         try:
-            return ExtendedKalmanFilter(
-                motion,
-                process_noise,
-                sensors,
-                noises,
-                gates,
-                gate_modes=modes,
-                gate_statistics=statistics,
-                checkpoint_every=every,
-            )
+            return ExtendedKalmanFilter(*parts, **keywords)
         except ValueError as err:
             raise ConfigError(f"filter: {err}") from err
     options = {} if options is None else options
     check_keys(options, "filter.slam", {"first_estimate_jacobians"})
     try:
-        return EKFSLAM(
-            motion,
-            process_noise,
-            sensors,
-            noises,
-            gates,
-            gate_modes=modes,
-            gate_statistics=statistics,
-            checkpoint_every=every,
-            **options,
-        )
+        return EKFSLAM(*parts, **keywords, **options)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"filter: {err}") from err
 
