@@ -65,6 +65,7 @@ __all__ = [
     "block_mahalanobis",
     "check_dt",
     "cholesky_with_jitter",
+    "apply_gate",
     "huber_root_weight",
     "leave_one_out_mahalanobis",
     "removed_logdet",
@@ -275,13 +276,9 @@ def update(
             distance = _leave_one_out_distance(
                 solve, cov, jac, pred, measurement, used, model, noise_chol, distance
             )
-        gated = used & (distance > gate_threshold)
-        if gate_mode == "huber":
-            root_w = root_w * huber_root_weight(distance, gated, gate_threshold)
-        else:
-            used = used & ~gated
-            root_w = used.to(mean.dtype)
-            trimmed = trimmed_log_likelihood(s_blocks, gated, gate_threshold)
+        used, root_w, gated, trimmed = apply_gate(
+            used, distance, s_blocks, gate_threshold, gate_mode
+        )
     weight = used.to(mean.dtype)
     # Substitute the prediction where unused so that y = 0 there and no NaN reaches
     # values or gradients through torch.where's other branch.
@@ -371,6 +368,32 @@ def leave_one_out_mahalanobis(
     loo = white.pow(2).sum(-1)
     good = (info == 0) & torch.isfinite(loo)
     return torch.where(used, torch.where(good, loo, predicted), 0.0)
+
+
+def apply_gate(
+    used: Tensor, distance: Tensor, s_blocks: Tensor, threshold: float, mode: str
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The gate's decision and its effect, shared by the EKF and EKF-SLAM updates.
+
+    Blocks with d_i² > γ are ``gated``; mode ``"reject"`` masks them and charges
+    :func:`trimmed_log_likelihood`, mode ``"huber"`` keeps them with
+    :func:`huber_root_weight`.
+
+    Args:
+        used: the measured, valid blocks ``(B, K)``. distance: d_i² ``(B, K)``.
+        s_blocks: the blocks' own S_i ``(B, K, m, m)``. threshold: γ.
+        mode: ``"reject"`` or ``"huber"``.
+
+    Returns:
+        ``(used (B, K), √w_i (B, K), gated (B, K), the rejected blocks' log-likelihood
+        (B,) or None)``.
+    """
+    gated = used & (distance > threshold)
+    if mode == "huber":
+        root_w = used.to(s_blocks.dtype) * huber_root_weight(distance, gated, threshold)
+        return used, root_w, gated, None
+    used = used & ~gated
+    return used, used.to(s_blocks.dtype), gated, trimmed_log_likelihood(s_blocks, gated, threshold)
 
 
 def trimmed_log_likelihood(s_blocks: Tensor, rejected: Tensor, threshold: float) -> Tensor:

@@ -64,14 +64,13 @@ from torchekf.filter import (
     FilterResult,
     _check_shape,
     _scatter_blocks,
+    apply_gate,
     block_mahalanobis,
     check_dt,
     cholesky_with_jitter,
-    huber_root_weight,
     leave_one_out_mahalanobis,
     removed_logdet,
     symmetrize,
-    trimmed_log_likelihood,
 )
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.models.landmark import LandmarkSensor
@@ -630,13 +629,9 @@ class EKFSLAM(ExtendedKalmanFilter):
             d2 = block_mahalanobis(s_blocks, pred, z, use, model)
             if self.gate_statistics[name] == "leave_one_out":
                 d2 = _leave_one_out(cov, jac, jac_m, cols, pred, z, use, model, noise_chol, d2)
-            gated = use & (d2 > self.active_gates()[name])
-            if self.gate_modes[name] == "huber":
-                root_w = root_w * huber_root_weight(d2, gated, self.active_gates()[name])
-            else:
-                use = use & ~gated
-                root_w = use.to(mean.dtype)
-                trimmed = trimmed_log_likelihood(s_blocks, gated, self.active_gates()[name])
+            use, root_w, gated, trimmed = apply_gate(
+                use, d2, s_blocks, self.active_gates()[name], self.gate_modes[name]
+            )
         weight = use.to(mean.dtype)
         z = torch.where(use[..., None], z, pred.detach())
         innov = model.measurement_space.local(pred, z) * weight[..., None]
