@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -749,13 +750,18 @@ def _blow_up_filter(checkpoint_every: int | None = None) -> ExtendedKalmanFilter
     )
 
 
-@pytest.mark.parametrize("checkpoint_every", [None, 2])
-def test_loss_of_definiteness_names_step_sequence_sensor_and_cause(checkpoint_every):
+@pytest.mark.parametrize("checkpoint_every, compiled", [(None, False), (2, False), (None, True)])
+def test_loss_of_definiteness_names_step_sequence_sensor_and_cause(checkpoint_every, compiled):
+    """The lean step lets the failed factor through as NaN; the run is then redone on
+    the checked path, which names where it failed. With ``compile_step`` this model's
+    torch.func Jacobian cannot be compiled: a warning says so and the step runs eager."""
     ekf = _blow_up_filter(checkpoint_every)
+    ekf.compile_step = compiled
     controls = torch.zeros(3, 5, 1)
     controls[1, 1:] = 1.0  # sequence 1 diverges from step 1 on
     initial_mean = torch.ones(3, 1, requires_grad=True)
-    with pytest.raises(torch.linalg.LinAlgError) as err:
+    warns = pytest.warns(UserWarning, match="compile_step: torch.compile cannot compile")
+    with pytest.raises(torch.linalg.LinAlgError) as err, warns if compiled else nullcontext():
         ekf(
             controls,
             {"pos": torch.zeros(3, 5, 1, 1)},

@@ -44,7 +44,8 @@ nothing becomes NaN. Residuals go through the measurement space's ``local`` (ang
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -85,7 +86,7 @@ def symmetrize(mat: Tensor) -> Tensor:
     return (mat + mat.mT).mul_(0.5)
 
 
-def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:
+def cholesky_with_jitter(mat: Tensor, name: str, checked: bool = True) -> Tensor:
     """Cholesky factor of ``mat`` ``(*B, d, d)``; on failure retry with a jitter of
     1e-12·trace/d (float64) or 1e-6·trace/d (lower precision), which only matters once
     P has lost definiteness; if that fails too, raise :class:`FilterDivergenceError`
@@ -93,6 +94,8 @@ def cholesky_with_jitter(mat: Tensor, name: str) -> Tensor:
     with an inf/NaN diagonal (an overflowed ``mat``) counts as a failure."""
     chol, info = torch.linalg.cholesky_ex(mat)
     failed = _failed(chol, info)
+    if not checked:
+        return torch.where(failed[..., None, None], torch.nan, chol)
     if bool(failed.any()):
         eps = 1e-12 if mat.dtype == torch.float64 else 1e-6
         d = mat.shape[-1]
@@ -187,6 +190,8 @@ def update(
     gate_threshold: float | None = None,
     gate_mode: str = "reject",
     gate_statistic: str = "predicted",
+    num_kept: int | None = None,
+    checked: bool = True,
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
 
@@ -247,13 +252,13 @@ def update(
     if mask is not None:
         present = present & mask
     num_blocks = present.shape[-1]
-    if not bool(present.any()):
+    kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
+    if kept == 0:
         # Nothing measured at this step in any sample (e.g. a slower sensor's off-steps).
         return _no_update(mean, cov, measurement, return_innovation_cov)
     index = None
     if compact and num_blocks > 1:
         # Only the measured landmarks of this step enter: K' = the most any sample has.
-        kept = int(present.sum(-1).max())
         if kept < num_blocks:
             index = torch.argsort(present.to(torch.int8), dim=-1, descending=True, stable=True)
             index = index[:, :kept]
@@ -274,7 +279,7 @@ def update(
         distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
         if gate_statistic == "leave_one_out":
             distance = _leave_one_out_distance(
-                solve, cov, jac, pred, measurement, used, model, noise_chol, distance
+                solve, cov, jac, pred, measurement, used, model, noise_chol, distance, checked
             )
         used, root_w, gated, trimmed = apply_gate(
             used, distance, s_blocks, gate_threshold, gate_mode
@@ -287,7 +292,7 @@ def update(
     m = innov.shape[-1]
     count = weight.sum(-1) * m
     new_delta, new_cov, nis, logdet_s = solve(
-        cov, jac, innov * root_w[..., None], root_w, noise_chol
+        cov, jac, innov * root_w[..., None], root_w, noise_chol, checked
     )
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
@@ -330,13 +335,13 @@ def block_mahalanobis(
 
 @torch.no_grad()
 def _leave_one_out_distance(
-    solve, cov, jac, pred, measurement, used, model, noise_chol, predicted
+    solve, cov, jac, pred, measurement, used, model, noise_chol, predicted, checked=True
 ) -> Tensor:
     """:func:`leave_one_out_mahalanobis` for :func:`update`'s blocks (detached)."""
     weight = used.to(cov.dtype)
     z = torch.where(used[..., None], measurement, pred)
     y = model.measurement_space.local(pred, z) * weight[..., None]
-    delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol)
+    delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol, checked)
     residual = y - torch.einsum("bkmd,bd->bkm", jac, delta)
     hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, post_cov, jac)
     return leave_one_out_mahalanobis(residual, noise_chol @ noise_chol.mT - hph, used, predicted)
@@ -450,7 +455,12 @@ def removed_logdet(root_w: Tensor, m: int, logdet_r: Tensor) -> Tensor:
 
 
 def _information_form(
-    cov: Tensor, jac: Tensor, innov: Tensor, weight: Tensor, noise_chol: Tensor
+    cov: Tensor,
+    jac: Tensor,
+    innov: Tensor,
+    weight: Tensor,
+    noise_chol: Tensor,
+    checked: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Square-root information update (module docstring).
 
@@ -462,7 +472,7 @@ def _information_form(
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
     """
     batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
-    chol_p = cholesky_with_jitter(cov, "the predicted covariance P")
+    chol_p = cholesky_with_jitter(cov, "the predicted covariance P", checked)
     # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
     eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
     inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
@@ -471,7 +481,7 @@ def _information_form(
     g = white_h.reshape(batch, -1, d) @ chol_p
     eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
     info = symmetrize(eye + g.mT @ g)
-    chol_a = cholesky_with_jitter(info, "I + GᵀG")
+    chol_a = cholesky_with_jitter(info, "I + GᵀG", checked)
     b = (g.mT @ white_y.reshape(batch, -1, 1))[..., 0]
     c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
     w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
@@ -484,7 +494,12 @@ def _information_form(
 
 
 def _covariance_form(
-    cov: Tensor, jac: Tensor, innov: Tensor, weight: Tensor, noise_chol: Tensor
+    cov: Tensor,
+    jac: Tensor,
+    innov: Tensor,
+    weight: Tensor,
+    noise_chol: Tensor,
+    checked: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Joseph-form update with the stacked K·m innovation (module docstring).
 
@@ -501,10 +516,15 @@ def _covariance_form(
     eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
     noise = torch.kron(eye_k, noise_chol @ noise_chol.mT)
     ph = cov @ h.mT
-    chol_s = cholesky_with_jitter(symmetrize(h @ ph + noise), "the innovation covariance S")
+    chol_s = cholesky_with_jitter(
+        symmetrize(h @ ph + noise), "the innovation covariance S", checked
+    )
     white_y = torch.linalg.solve_triangular(chol_s, y, upper=False)
-    # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ
-    gain_t = torch.cholesky_solve(ph.mT, chol_s)
+    # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ, by two triangular solves (cholesky_solve
+    # checks its input on the host at every call).
+    gain_t = torch.linalg.solve_triangular(
+        chol_s.mT, torch.linalg.solve_triangular(chol_s, ph.mT, upper=False), upper=True
+    )
     delta = (gain_t.mT @ y)[..., 0]
     a = torch.eye(d, dtype=cov.dtype, device=cov.device) - gain_t.mT @ h
     new_cov = symmetrize(a @ cov @ a.mT + gain_t.mT @ noise @ gain_t)
@@ -623,6 +643,20 @@ class ExtendedKalmanFilter(nn.Module):
             peak memory of T/c carries plus one chunk instead of all T steps'
             intermediates, for about one more forward pass of compute. None (default):
             a plain unroll.
+        compile_step: run each time step (predict and all updates) through
+            ``torch.compile``, built on the first run and kept for later runs of the same
+            shapes; the compaction size of each sensor is then the most blocks any sample
+            measures at any step, so that one compiled step serves the whole run. The
+            outputs equal the uncompiled ones to round-off (tests: 1e-12). Compiling
+            takes tens of seconds, so it pays on long runs (see the README's figures).
+
+    Every run takes the *lean step*: the compaction sizes and skipped updates are read
+    from the masks once, before the loop, and a failed Cholesky factorisation turns its
+    samples' values into NaN instead of stopping the loop, so that no step synchronises
+    with the host. A run whose log-likelihood is not finite everywhere is done again on
+    the checked path, which retries a failed factorisation with jitter and raises
+    :class:`~torchekf.errors.FilterDivergenceError` naming the step, the sensor and the
+    sequences.
     """
 
     maps_landmarks = False
@@ -638,8 +672,12 @@ class ExtendedKalmanFilter(nn.Module):
         gate_modes: Mapping[str, str] | None = None,
         gate_statistics: Mapping[str, str] | None = None,
         checkpoint_every: int | None = None,
+        compile_step: bool = False,
     ) -> None:
         super().__init__()
+        self.compile_step = bool(compile_step)
+        self._compiled = None
+        self._compile_failed = False
         if checkpoint_every is not None and (
             isinstance(checkpoint_every, bool) or int(checkpoint_every) < 1
         ):
@@ -712,6 +750,97 @@ class ExtendedKalmanFilter(nn.Module):
     def tangent_dim(self) -> int:
         """d, the size of a covariance."""
         return self.motion.state_space.tangent_dim
+
+    def _step(
+        self,
+        mean: Tensor,
+        cov: Tensor,
+        control: Tensor,
+        measurements: tuple[Tensor, ...],
+        masks: tuple[Tensor | None, ...],
+        process_cov: Tensor,
+        chols: tuple[Tensor, ...],
+        dt: float,
+        order: tuple[str, ...],
+        kept: tuple[int, ...],
+        return_innovations: bool,
+        update_form: str,
+        checked: bool,
+    ) -> tuple[Tensor, ...]:
+        """One predict and the sensors' updates at one step, a function of tensors only
+        (so that ``torch.compile`` captures it whole when ``checked`` is False).
+
+        Args: x ``(B, n)``, P ``(B, d, d)``, u_t ``(B, du)``, per sensor of ``order``
+        z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)`` and K'_t; Q
+        ``(d, d)``.
+
+        Returns:
+            ``(x⁺, P⁺, log p(y_t), NIS, count, *used, *gated, *innovations, *S)``.
+        """
+        mean, cov = predict(mean, cov, self.motion, process_cov, control, dt)
+        ll = control.new_zeros(control.shape[0])
+        nis = torch.zeros_like(ll)
+        count = torch.zeros_like(ll)
+        gates = self.active_gates()
+        used, gated, innovations, innov_covs = [], [], [], []
+        for name, z, mask, chol, num_kept in zip(order, measurements, masks, chols, kept):
+            try:
+                res = update(
+                    mean,
+                    cov,
+                    self.sensors[name],
+                    chol,
+                    z,
+                    mask,
+                    return_innovation_cov=return_innovations,
+                    form=update_form,
+                    gate_threshold=gates.get(name),
+                    gate_mode=self.gate_modes.get(name, "reject"),
+                    gate_statistic=self.gate_statistics.get(name, "predicted"),
+                    num_kept=num_kept,
+                    checked=checked,
+                )
+            except FilterDivergenceError as err:
+                raise err.at(sensor=name) from None
+            mean, cov = res.mean, res.cov
+            ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
+            used.append(res.used)
+            if name in gates:
+                gated.append(res.gated)
+            if return_innovations:
+                innovations.append(res.innovation)
+                innov_covs.append(res.innovation_cov)
+        return (mean, cov, ll, nis, count, *used, *gated, *innovations, *innov_covs)
+
+    def __getstate__(self) -> dict:
+        # A compiled step is bound to this instance: a copy or an unpickled filter
+        # compiles its own.
+        return {**super().__getstate__(), "_compiled": None, "_compile_failed": False}
+
+    def _compiled_step(self) -> Callable[..., tuple[Tensor, ...]]:
+        """:meth:`_step` under ``torch.compile``, built on first use and kept (one
+        compilation per distinct set of shapes and options). A step that torch.compile
+        cannot capture (e.g. a model whose Jacobian comes from ``torch.func``) warns once
+        and runs uncompiled from then on, with the same results."""
+        if self._compiled is None:
+            self._compiled = torch.compile(self._step, dynamic=False)
+
+        def run(*args: object) -> tuple[Tensor, ...]:
+            if self._compile_failed:
+                return self._step(*args)
+            try:
+                return self._compiled(*args)
+            except torch._dynamo.exc.TorchDynamoException as err:
+                reason = str(err).strip().splitlines()[0] if str(err).strip() else ""
+                warnings.warn(
+                    "compile_step: torch.compile cannot compile this filter's step "
+                    f"({type(err).__name__}: {reason}); running it uncompiled",
+                    stacklevel=2,
+                )
+                self._compile_failed = True
+                return self._step(*args)
+
+        return run
 
     def validate_inputs(
         self,
@@ -790,48 +919,69 @@ class ExtendedKalmanFilter(nn.Module):
 
         check_filter_inputs(self, controls, measurements, initial_mean, initial_cov, masks, dt)
         masks = masks or {}
-        process_cov = self.process_noise.matrix()
-        chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
-        batch = controls.shape[0]
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
-        order = [name for name in self.sensors if name in measurements]
+        order = tuple(name for name in self.sensors if name in measurements)
+        # Compaction sizes from the masks, once, before the loop (one host sync per
+        # sensor instead of two per sensor and step): K'_t = the most blocks any sample
+        # measures at step t; 0 skips the update.
+        kept = {}
+        for name in order:
+            present = torch.isfinite(measurements[name]).all(-1)
+            if name in masks:
+                present = present & masks[name]
+            kept[name] = present.sum(-1).amax(0).tolist()
+            if self.compile_step and max(kept[name]) > 0:
+                # One fixed size: a compiled step is built once per distinct shape.
+                kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
+        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, kept)
+        result = self._unroll(*args, return_innovations, update_form, checked=False)
+        if not bool(torch.isfinite(result.log_likelihood).all()):
+            # A factorisation failed (or a model returned inf/NaN) somewhere: redo the run
+            # on the checked path, which retries a failed Cholesky with jitter and raises
+            # FilterDivergenceError naming the step, the sensor and the sequences.
+            result = self._unroll(*args, return_innovations, update_form, checked=True)
+        return result
+
+    def _unroll(
+        self,
+        controls: Tensor,
+        measurements: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor],
+        initial_mean: Tensor,
+        initial_cov: Tensor,
+        dt: float,
+        order: tuple[str, ...],
+        kept: Mapping[str, list[int]],
+        return_innovations: bool,
+        update_form: str,
+        checked: bool,
+    ) -> FilterResult:
+        """The scan over t of :meth:`_step` (see :meth:`forward`). ``checked=False`` is
+        the lean step: no host synchronisation, a failed Cholesky factor becomes NaN;
+        ``checked=True`` checks every factorisation (and always runs uncompiled)."""
+        process_cov = self.process_noise.matrix()
+        chols = tuple(self.measurement_noise[name].cholesky() for name in order)
         gated_names = [name for name in order if name in self.active_gates()]
-        saved = order if return_innovations else []
+        saved = order if return_innovations else ()
+        step_fn = self._step if checked or not self.compile_step else self._compiled_step()
 
         def step(t: int, carry: tuple[Tensor, ...]) -> tuple[tuple[Tensor, ...], tuple]:
-            mean, cov = predict(*carry, self.motion, process_cov, controls[:, t], dt)
-            ll = controls.new_zeros(batch)
-            nis = controls.new_zeros(batch)
-            count = controls.new_zeros(batch)
-            used, gated, innovations, innov_covs = [], [], [], []
-            for name in order:
-                try:
-                    res = update(
-                        mean,
-                        cov,
-                        self.sensors[name],
-                        chols[name],
-                        measurements[name][:, t],
-                        masks[name][:, t] if name in masks else None,
-                        return_innovation_cov=return_innovations,
-                        form=update_form,
-                        gate_threshold=self.active_gates().get(name),
-                        gate_mode=self.gate_modes.get(name, "reject"),
-                        gate_statistic=self.gate_statistics.get(name, "predicted"),
-                    )
-                except FilterDivergenceError as err:
-                    raise err.at(sensor=name) from None
-                mean, cov = res.mean, res.cov
-                ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
-                used.append(res.used)
-                if name in gated_names:
-                    gated.append(res.gated)
-                if return_innovations:
-                    innovations.append(res.innovation)
-                    innov_covs.append(res.innovation_cov)
-            out = (mean, cov, ll, nis, count, *used, *gated, *innovations, *innov_covs)
-            return (mean, cov), out
+            out = step_fn(
+                *carry,
+                controls[:, t],
+                tuple(measurements[name][:, t] for name in order),
+                tuple(masks[name][:, t] if name in masks else None for name in order),
+                process_cov,
+                chols,
+                dt,
+                order,
+                tuple(kept[name][t] for name in order),
+                return_innovations,
+                update_form,
+                checked,
+            )
+            return out[:2], out
 
         _, outs = scan(step, (initial_mean, initial_cov), controls.shape[1], self.checkpoint_every)
         mean, cov, ll, nis, count, *rest = outs

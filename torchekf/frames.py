@@ -59,27 +59,11 @@ __all__ = [
     "SE3Frame",
     "pose_frame",
     "rotation_matrix",
-    "small_matmul",
     "stack_matrix",
     "yaw_rotation",
 ]
 
 PLANAR_POSE = VectorSpace(3, angle_indices=(2,))
-
-
-def small_matmul(a: Tensor, b: Tensor) -> Tensor:
-    """a @ b for many tiny matrices, as one broadcast multiply and sum.
-
-    On a CPU, B·K products of 3×3 matrices through ``matmul`` cost one small GEMM each;
-    this is one elementwise kernel.
-
-    Args:
-        a: ``(*S, m, k)``. b: ``(*S, k, n)`` (leading shapes broadcast).
-
-    Returns:
-        ``(*S, m, n)``.
-    """
-    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 
 
 def stack_matrix(rows: Sequence[Sequence[Tensor]]) -> Tensor:
@@ -269,7 +253,7 @@ class SE3Frame(PoseFrame):
         rot, pos = self.pose(state)
         m = torch.einsum("...ij,...kj->...ki", rot, points) + pos[..., None, :]
         rot_k = rot[..., None, :, :]
-        d_rot = -small_matmul(rot_k, so3.hat(points))
+        d_rot = -(rot_k @ so3.hat(points))
         return m, torch.cat((rot_k.expand_as(d_rot), d_rot), -1)
 
     def embed(self, jac: Tensor, state: Tensor) -> Tensor:

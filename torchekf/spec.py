@@ -17,7 +17,8 @@ A filter with a sensor that maps its landmarks (a landmark sensor with ``landmar
 and ``num_landmarks``) is an :class:`~torchekf.slam.EKFSLAM`; its options go under
 ``slam: {first_estimate_jacobians}``. ``checkpoint_every: c`` (either filter; default
 null) runs the unroll with a backward pass checkpointed every c steps
-(:mod:`torchekf.unroll`).
+(:mod:`torchekf.unroll`); ``compile_step: true`` (known-map filter; default false) runs
+each step through ``torch.compile`` (:class:`~torchekf.filter.ExtendedKalmanFilter`).
 
 ``class`` is a built-in name (see :data:`MOTION_MODELS`, :data:`OBSERVATION_MODELS`) or
 a dotted import path ``package.module.ClassName`` of a user model, in which case the
@@ -206,6 +207,7 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
         "dt",
         "slam",
         "checkpoint_every",
+        "compile_step",
         "motion",
         "process_noise",
         "sensors",
@@ -261,6 +263,9 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
     every = spec.get("checkpoint_every")
     if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
         raise ConfigError(f"filter.checkpoint_every must be an integer >= 1 or null, got {every!r}")
+    compile_step = spec.get("compile_step", False)
+    if not isinstance(compile_step, bool):
+        raise ConfigError(f"filter.compile_step must be true or false, got {compile_step!r}")
     options = spec.get("slam")
     parts = (motion, process_noise, sensors, noises, gates)
     keywords = dict(gate_modes=modes, gate_statistics=statistics, checkpoint_every=every)
@@ -271,9 +276,13 @@ def _build_filter(spec: dict, base_dir: str | Path | None) -> ExtendedKalmanFilt
                 "landmarks: null and num_landmarks)"
             )
         try:
-            return ExtendedKalmanFilter(*parts, **keywords)
+            return ExtendedKalmanFilter(*parts, **keywords, compile_step=compile_step)
         except ValueError as err:
             raise ConfigError(f"filter: {err}") from err
+    if compile_step:
+        raise ConfigError(
+            "filter.compile_step is for the known-map filter; EKF-SLAM's step runs uncompiled"
+        )
     options = {} if options is None else options
     check_keys(options, "filter.slam", {"first_estimate_jacobians"})
     try:
@@ -316,6 +325,8 @@ def filter_spec(ekf: ExtendedKalmanFilter, dt: float | None = None) -> dict:
             out["sensors"][name]["gate_statistic"] = ekf.gate_statistics[name]
     if ekf.checkpoint_every is not None:
         out["checkpoint_every"] = ekf.checkpoint_every
+    if ekf.compile_step:
+        out["compile_step"] = True
     if isinstance(ekf, EKFSLAM):
         out["slam"] = {
             "first_estimate_jacobians": ekf.first_estimate_jacobians,

@@ -47,7 +47,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchekf.frames import small_matmul, stack_matrix
+from torchekf.frames import stack_matrix
 from torchekf.manifolds import VectorSpace
 from torchekf.models.camera import CameraSensor, PinholeIntrinsics, safe_depth
 from torchekf.parameters import Calibration, finite_vector, register_value
@@ -233,7 +233,7 @@ class RadialPinholeCamera(CameraSensor):
         fx, fy, _, _, s = self.intrinsics.values().unbind(-1)
         zero = torch.zeros_like(inv)
         normal = stack_matrix([[inv, zero, -x_n[..., 0] * inv], [zero, inv, -x_n[..., 1] * inv]])
-        d_n = small_matmul(dist, normal)
+        d_n = dist @ normal
         jac = torch.stack((fx * d_n[..., 0, :] + s * d_n[..., 1, :], fy * d_n[..., 1, :]), -2)
         return self._pixels(x_d), jac
 

@@ -38,7 +38,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from torchekf.frames import Mount, PoseFrame, pose_frame, small_matmul
+from torchekf.frames import Mount, PoseFrame, pose_frame
 from torchekf.manifolds import Manifold
 from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.parameters import Calibration
@@ -247,11 +247,11 @@ class LandmarkSensor(ObservationModel, register=False):
         p_s, dq, to_sensor = self.sensor_points(state, points)
         z, j_proj = self.project_jacobian(p_s)
         chain = j_proj @ to_sensor
-        h_x = self.frame.embed(small_matmul(chain, dq), state)
+        h_x = self.frame.embed(chain @ dq, state)
         h_m = None
         if landmark_jacobian:
             rot, _ = self.frame.pose(state)
-            h_m = small_matmul(chain, rot[..., None, :, :].mT)[..., : self.landmark_dim]
+            h_m = (chain @ rot[..., None, :, :].mT)[..., : self.landmark_dim]
         return z, h_x, h_m, self.point_valid(p_s)
 
     def lift(self, state: Tensor, measurement: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -268,7 +268,7 @@ class LandmarkSensor(ObservationModel, register=False):
         q, to_body = self.mount.to_body(p_s)
         m, dm = self.frame.to_world(state, q)
         rot, _ = self.frame.pose(state)
-        g_z = small_matmul(rot[..., None, :, :], to_body @ j_g)
+        g_z = rot[..., None, :, :] @ (to_body @ j_g)
         w = self.landmark_dim
         g_x = self.frame.embed(dm, state)
         return m[..., :w], g_x[..., :w, :], g_z[..., :w, :]

@@ -1,0 +1,106 @@
+"""The lean step of the EKF: no host synchronisation inside the time loop, one graph for
+``torch.compile``, and a compiled step whose outputs and gradients equal the eager ones."""
+
+import pytest
+import torch
+import torch._dynamo
+from helpers import camera_data, camera_filter, run_camera
+from torch.profiler import ProfilerActivity, profile
+
+from torchekf.filter import ExtendedKalmanFilter
+
+# The ops by which a tensor value reaches Python (a host synchronisation on a GPU).
+HOST_READS = ("aten::_local_scalar_dense", "aten::item", "aten::is_nonzero")
+
+
+def gated_camera_filter(mode: str, statistic: str) -> ExtendedKalmanFilter:
+    base = camera_filter()
+    return ExtendedKalmanFilter(
+        base.motion,
+        base.process_noise,
+        dict(base.sensors),
+        dict(base.measurement_noise),
+        gates={"camera": 0.999},
+        gate_modes={"camera": mode},
+        gate_statistics={"camera": statistic},
+    )
+
+
+VARIANTS = {
+    "plain": lambda: camera_filter(),
+    "reject, leave-one-out": lambda: gated_camera_filter("reject", "leave_one_out"),
+    "huber": lambda: gated_camera_filter("huber", "predicted"),
+}
+
+
+def host_reads(ekf: ExtendedKalmanFilter, data: dict, **options) -> int:
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        run_camera(ekf, data, **options)
+    return sum(e.count for e in prof.key_averages() if e.key in HOST_READS)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("form", ["information", "covariance"])
+def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
+    """The compaction sizes, skipped updates and factorisation checks are decided once per
+    run, so the count of tensor-to-Python reads is the same for 4 and for 16 steps (the
+    old step read two per sensor and step, and two per Cholesky factorisation)."""
+    ekf = VARIANTS[variant]()
+    short, long = camera_data(ekf, 3, 4), camera_data(ekf, 3, 16)
+    counts = [host_reads(ekf, d, update_form=form) for d in (short, long)]
+    assert counts[0] == counts[1], counts
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("form", ["information", "covariance"])
+def test_step_is_one_graph_for_torch_compile(variant, form):
+    """Dynamo traces the lean step whole: no graph break, so ``compile_step`` compiles
+    every operation of a step into one graph."""
+    ekf = VARIANTS[variant]()
+    data = camera_data(ekf, 3, 2)
+    order = ("camera",)
+    chol = ekf.measurement_noise["camera"].cholesky()
+    explanation = torch._dynamo.explain(ekf._step)(
+        data["initial_mean"],
+        data["initial_cov"],
+        data["controls"][:, 0],
+        (data["meas_camera"][:, 0],),
+        (data["mask_camera"][:, 0],),
+        ekf.process_noise.matrix(),
+        (chol,),
+        float(data["dt"]),
+        order,
+        (5,),
+        True,
+        form,
+        False,
+    )
+    assert explanation.graph_break_count == 0, [b.reason for b in explanation.break_reasons]
+    assert explanation.graph_count == 1
+
+
+def test_compiled_step_equals_the_eager_step_in_values_and_gradients():
+    """``compile_step=True``: every output and the gradient of the log-likelihood with
+    respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
+    their scale, with the fixed compaction size the compiled step uses."""
+    ekf = gated_camera_filter("reject", "predicted")
+    data = camera_data(ekf, 4, 12, seed=3)
+    outputs, grads = [], []
+    for compiled in (False, True):
+        ekf.compile_step = compiled
+        ekf.zero_grad()
+        res = run_camera(ekf, data)
+        res.log_likelihood.sum().backward()
+        outputs.append(
+            [res.mean, res.cov, res.log_likelihood, res.nis, res.innovations["camera"]]
+            + [res.innovation_covs["camera"], res.masks["camera"], res.gated["camera"]]
+        )
+        grads.append([p.grad.clone() for p in ekf.parameters()])
+    assert ekf._compiled is not None
+    for eager, compiled in zip(outputs[0] + grads[0], outputs[1] + grads[1]):
+        if eager.dtype == torch.bool:
+            assert torch.equal(eager, compiled)
+        else:
+            scale = max(1.0, float(eager.detach().abs().max()))
+            assert float((eager.detach() - compiled.detach()).abs().max()) <= 1e-12 * scale
+    assert any(bool(g.abs().max() > 0) for g in grads[1])
