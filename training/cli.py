@@ -76,4 +76,6 @@ def cli_main(args: list[str] | None = None, run: bool = True) -> LightningCLI:
         run=run,
         seed_everything_default=0,
         save_config_kwargs={"overwrite": True},
+        # The data module shards the sequences over DDP ranks itself (exactly, no padding).
+        trainer_defaults={"use_distributed_sampler": False},
     )

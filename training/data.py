@@ -133,6 +133,16 @@ class EKFDataModule(L.LightningDataModule):
         return DataLoader(dataset, batch_size=size, shuffle=False)
 
     def train_dataloader(self) -> DataLoader:
+        trainer = getattr(self, "trainer", None)
+        world = trainer.world_size if trainer is not None else 1
+        if world > 1:
+            # DDP: rank r filters sequences r, r + W, r + 2W, … (no sequence twice, none
+            # left out, unlike a DistributedSampler that pads); the loss is all-reduced.
+            count = self.train_data["controls"].shape[0]
+            if count < world:
+                raise ValueError(f"{count} training sequences cannot be shared by {world} ranks")
+            index = torch.arange(count)[trainer.global_rank :: world]
+            return self._loader(_split(self.train_data, index))
         return self._loader(self.train_data)
 
     def val_dataloader(self) -> DataLoader:

@@ -230,6 +230,8 @@ class EKFLearner(L.LightningModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         self.dt = float(batch["dt"].reshape(-1)[0])
         loss = filter_loss(self.ekf, self(batch), batch, self.loss_name)
+        if self.trainer.world_size > 1:
+            loss = self._loss_of_all_ranks(loss, batch["controls"].shape[0])
         self.log(
             "train_loss",
             loss,
@@ -240,6 +242,31 @@ class EKFLearner(L.LightningModule):
         )
         return loss
 
+    def _loss_of_all_ranks(self, loss: torch.Tensor, count: int) -> torch.Tensor:
+        """Several processes (DDP), each filtering its own shard of the training
+        sequences (:class:`~training.data.EKFDataModule`): the loss of *all* sequences.
+
+        With ℓ_r the mean loss of rank r's B_r sequences, the full-batch loss is
+        L = Σ_r B_r ℓ_r / Σ_r B_r. L-BFGS's line search compares loss values, so every
+        rank must see L itself (all-reduced), not its own ℓ_r, or the ranks' searches
+        take different steps and their parameters drift apart. The returned tensor has
+        the value L and the gradient of W · B_r ℓ_r / B (W ranks), which DDP's averaging
+        of the gradients over the ranks turns into ∇L.
+        """
+        parts = torch.stack([loss.detach() * count, loss.new_tensor(float(count))])
+        total = self.trainer.strategy.reduce(parts, reduce_op="sum")
+        sequences = int(total[1])
+        expected = getattr(getattr(self.trainer, "datamodule", None), "train_data", None)
+        if expected is not None and sequences != expected["controls"].shape[0]:
+            raise RuntimeError(
+                f"the {self.trainer.world_size} ranks filtered {sequences} training "
+                f"sequences in all, the data hold {expected['controls'].shape[0]}: each rank "
+                "must get its own shard (EKFDataModule shards; Trainer(use_distributed_sampler="
+                "False), the default of `python -m training`, keeps Lightning from sharding again)"
+            )
+        scaled = loss * (self.trainer.world_size * count / sequences)
+        return scaled + (total[0] / sequences - scaled).detach()
+
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         result = self(batch)
         size = batch["controls"].shape[0]
@@ -248,14 +275,16 @@ class EKFLearner(L.LightningModule):
             filter_loss(self.ekf, result, batch, "innovation_nll"),
             prog_bar=True,
             batch_size=size,
+            sync_dist=True,
         )
-        self.log("val_nis_ratio", nis_ratio(result), batch_size=size)
+        self.log("val_nis_ratio", nis_ratio(result), batch_size=size, sync_dist=True)
         if "states" in batch:
             self.log(
                 "val_rmse",
                 position_rmse(self.ekf, result, batch["states"]),
                 prog_bar=True,
                 batch_size=size,
+                sync_dist=True,
             )
 
     def on_train_epoch_start(self) -> None:
@@ -366,6 +395,8 @@ class EKFLearner(L.LightningModule):
         self._gates_from = checkpoint.get("torchekf_gates_from")
 
     def on_fit_end(self) -> None:
+        if self.trainer.global_rank != 0:
+            return  # the report and the exports are rank 0's (every rank holds the same values)
         if self.ekf.gates and self.gate_from_epoch == "converged" and self._gates_from is None:
             self.print(
                 "gate_from_epoch: converged, but the gate-free fit did not converge within "
