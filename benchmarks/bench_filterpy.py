@@ -34,8 +34,10 @@ filterpy runs one ``ExtendedKalmanFilter`` per sequence in a Python loop over se
 and steps, so its cost is linear in B: it is timed on min(B, 16) sequences (fewer for
 long T) and reported as trajectory-steps/s. torchekf runs all B sequences at once, in a
 worker subprocess per row so that the peak RSS is the row's own. Each torchekf row is
-forward (``torch.no_grad``) or forward+backward (log-likelihood summed, ``backward``);
-filterpy has no gradients, so its forward rate stands beside both.
+forward (``torch.no_grad``) or forward+backward (log-likelihood summed, ``backward``),
+eager or with the filter's ``compile_step`` ("compiled" rows; the compilation is in the
+warm-up run, whose time is reported too); filterpy has no gradients, so its forward
+rate stands beside all of them.
 
     python benchmarks/bench_filterpy.py [--quick] [--write] [--max-peak-gib 16]
         [--filterpy-sequences 16] [--check-sequences 4]
@@ -76,6 +78,10 @@ STEPS = 100
 LONG_STEPS = (1000, 10000)
 LONG_BATCHES = (1, 64)
 TOLERANCE = 1e-8
+# Rows with the filter's compile_step (torch.compile of the step); the compilation is in
+# the warm-up run, reported beside the best time.
+COMPILED = ", compiled"
+COMPILED_BATCHES = (1, 64, 1024, 4096)
 CHECK_STEPS = 200
 # Rows with B·T or T at or above these run once after the warm-up, smaller ones best of 3.
 SINGLE_RUN_SIZE = 1024 * 100
@@ -333,15 +339,18 @@ def reset_peak_rss() -> bool:
     return True
 
 
-def best_time(run: Callable[[], object], repeats: int) -> float:
-    """Best wall time of ``repeats`` calls of ``run`` after one warm-up call."""
+def best_time(run: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """``(best wall time of repeats calls of run, wall time of the warm-up call before
+    them)``; the warm-up of a compiled filter includes its compilation."""
+    start = time.perf_counter()
     run()
+    warm_up = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         run()
         times.append(time.perf_counter() - start)
-    return min(times)
+    return min(times), warm_up
 
 
 def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int) -> dict:
@@ -349,9 +358,10 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
     on the first ``filterpy_count`` of the same data."""
     data, ekf = scenario_data(batch, steps)
     scenario = CameraScenario.from_filter(ekf, float(data["dt"]))
+    ekf.compile_step = mode.endswith(COMPILED)
 
     def torchekf_once() -> None:
-        if mode == "forward":
+        if mode.split(",")[0] == "forward":
             with torch.no_grad():
                 run_on_data(ekf, data, return_innovations=False)
         else:
@@ -360,14 +370,15 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
 
     reset = reset_peak_rss()
     before = rss_mib()
-    seconds = best_time(torchekf_once, repeats)
+    seconds, warm_up = best_time(torchekf_once, repeats)
     peak = peak_rss_mib()
-    fp_seconds = best_time(lambda: filterpy_batch(scenario, data, filterpy_count), repeats)
+    fp_seconds, _ = best_time(lambda: filterpy_batch(scenario, data, filterpy_count), repeats)
     return {
         "mode": mode,
         "batch": batch,
         "steps": steps,
         "seconds": seconds,
+        "warm_up_seconds": warm_up,
         "rate": batch * steps / seconds,
         "peak_rss_mib": peak,
         "rss_before_mib": before,
@@ -387,7 +398,8 @@ def run_worker(mode: str, batch: int, steps: int, filterpy_count: int) -> dict:
         sys.exit(f"worker {mode} B={batch} T={steps} failed:\n{out.stderr}")
     row = json.loads(out.stdout.strip().splitlines()[-1])
     print(
-        f"{mode:16s} B={batch:5d} T={steps:5d}  torchekf {row['seconds']:8.3f} s "
+        f"{mode:26s} B={batch:5d} T={steps:5d}  torchekf {row['seconds']:8.3f} s "
+        f"(warm-up {row['warm_up_seconds']:6.1f} s) "
         f"{row['rate']:10.0f} traj-steps/s, peak RSS {row['peak_rss_mib']:6.0f} MiB  |  "
         f"filterpy ({filterpy_count:2d} seq) {row['filterpy_rate']:7.0f} traj-steps/s  |  "
         f"ratio {row['rate'] / row['filterpy_rate']:7.2f}",
@@ -417,7 +429,13 @@ def plan(quick: bool) -> list[tuple[str, int, int]]:
     rows = [("forward", b, STEPS) for b in batches]
     if not quick:
         rows += [("forward", b, t) for t in LONG_STEPS for b in LONG_BATCHES]
-    return rows + [("forward+backward", b, STEPS) for b in batches]
+    rows += [("forward+backward", b, STEPS) for b in batches]
+    compiled = QUICK_BATCHES if quick else COMPILED_BATCHES
+    rows += [("forward" + COMPILED, b, STEPS) for b in compiled]
+    if not quick:
+        rows += [("forward" + COMPILED, 1, LONG_STEPS[0])]
+        rows += [("forward+backward" + COMPILED, b, STEPS) for b in COMPILED_BATCHES[-2:]]
+    return rows
 
 
 def scaling(rows: list[dict], mode: str) -> str:
@@ -470,20 +488,22 @@ def report(
             88,
         ),
         "",
-        "| mode | B | T | torchekf time (s) | torchekf traj-steps/s | RSS before (MiB) "
-        "| peak RSS (MiB) | filterpy sequences | filterpy traj-steps/s | ratio |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| mode | B | T | torchekf time (s) | warm-up (s) | torchekf traj-steps/s "
+        "| RSS before (MiB) | peak RSS (MiB) | filterpy sequences | filterpy traj-steps/s "
+        "| ratio |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         head = f"| {r['mode']} | {r['batch']} | {r['steps']} |"
         if "seconds" not in r:
             lines.append(
                 f"{head} skipped: estimated peak {r['estimated_peak_mib'] / 1024:.1f} GiB "
-                f"> {limit_gib:g} GiB | | | | | | |"
+                f"> {limit_gib:g} GiB | | | | | | | |"
             )
             continue
         lines.append(
-            f"{head} {r['seconds']:.3f} | {r['rate']:.0f} | {r['rss_before_mib']:.0f} | "
+            f"{head} {r['seconds']:.3f} | {r['warm_up_seconds']:.1f} | {r['rate']:.0f} | "
+            f"{r['rss_before_mib']:.0f} | "
             f"{r['peak_rss_mib']:.0f} | "
             f"{r['filterpy_sequences']} | {r['filterpy_rate']:.0f} | "
             f"{r['rate'] / r['filterpy_rate']:.2f} |"
@@ -492,7 +512,16 @@ def report(
         "",
         "Scaling time(B = 4096) / time(B = 1024) at T = 100 (4.00 = linear in B): "
         f"forward {scaling(rows, 'forward')}, forward+backward "
-        f"{scaling(rows, 'forward+backward')}.",
+        f"{scaling(rows, 'forward+backward')}; compiled: forward "
+        f"{scaling(rows, 'forward' + COMPILED)}, forward+backward "
+        f"{scaling(rows, 'forward+backward' + COMPILED)}.",
+        "",
+        textwrap.fill(
+            "Compiled rows: the filter's `compile_step` (`torch.compile` of one time step); "
+            "the warm-up run includes the compilation (with torch's on-disk compile cache "
+            "cold or warm, as it was for the row).",
+            88,
+        ),
     ]
     return "\n".join(lines) + "\n"
 
@@ -556,7 +585,7 @@ def main() -> None:
         estimate = estimated_peak(rows, mode, batch, steps)
         if estimate is not None and estimate > limit_mib:
             print(
-                f"{mode:16s} B={batch:5d} T={steps:5d}  skipped: estimated peak "
+                f"{mode:26s} B={batch:5d} T={steps:5d}  skipped: estimated peak "
                 f"{estimate / 1024:.1f} GiB",
                 flush=True,
             )

@@ -34,7 +34,8 @@ def fit(config: Path, out: Path, devices: int) -> tuple[dict[str, float], str]:
     args += ["--trainer.strategy", "ddp" if devices > 1 else "auto"]
     args += ["--trainer.enable_progress_bar", "false", "--trainer.logger", "false"]
     args += ["--model.export_path", str(out / "learned.yaml"), "--model.num_threads", "1"]
-    args += ["--model.standard_errors", "false", "--model.plots", "false"]
+    # The end-of-fit report (standard errors, plots, export) runs on rank 0 only: on.
+    args += ["--model.standard_errors", "true", "--model.plots", "true"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False
@@ -50,6 +51,8 @@ def test_two_processes_learn_the_same_values_as_one(tmp_path):
     one, _ = fit(config, tmp_path / "one", 1)
     two, log = fit(config, tmp_path / "two", 2)
     assert "MEMBER: 2/2" in log  # the second rank did run
+    assert log.count("standard errors (training data)") == 1  # rank 0 reported, once
+    assert (tmp_path / "two" / "learned.safetensors").is_file()
     assert set(one) == set(two)
     initial = yaml.safe_load(config.read_text())["model"]["filter"]["process_noise"]["std"]
     assert abs(one["Q.std[px]"] / initial[0] - 1) > 0.1, one  # the fit moved the values

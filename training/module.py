@@ -395,8 +395,11 @@ class EKFLearner(L.LightningModule):
         self._gates_from = checkpoint.get("torchekf_gates_from")
 
     def on_fit_end(self) -> None:
+        # Trainer.log_dir is a collective under DDP: every rank asks, then only rank 0
+        # reports and exports (every rank holds the same values).
+        log_dir = Path(self.trainer.log_dir or self.trainer.default_root_dir)
         if self.trainer.global_rank != 0:
-            return  # the report and the exports are rank 0's (every rank holds the same values)
+            return
         if self.ekf.gates and self.gate_from_epoch == "converged" and self._gates_from is None:
             self.print(
                 "gate_from_epoch: converged, but the gate-free fit did not converge within "
@@ -441,7 +444,7 @@ class EKFLearner(L.LightningModule):
             self.summary["identifiable"] = errors.identifiable
             lines += ["", "standard errors (training data):", format_errors(errors)]
         if self.plots:
-            lines.append(self._plots(val, true_values))
+            lines.append(self._plots(val, true_values, log_dir / "plots"))
         if self.export_path and self.dt is not None:
             info = {k: v for k, v in self.summary.items() if k.startswith("held_out")}
             paths = export_params_staged(self.ekf, self.export_path, self.dt, extra=info or None)
@@ -468,8 +471,7 @@ class EKFLearner(L.LightningModule):
             lines.append(format_consistency(report, f"held-out consistency, {label} values"))
         return lines
 
-    def _plots(self, val: dict[str, torch.Tensor] | None, true_values) -> str:
-        root = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "plots"
+    def _plots(self, val: dict[str, torch.Tensor] | None, true_values, root: Path) -> str:
         paths = [plot_convergence(self.history, root / "convergence.png", true_values)]
         if val is not None:
             report = self.summary.get("consistency", {}).get("learned")
