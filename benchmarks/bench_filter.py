@@ -2,8 +2,9 @@
 
 Camera scenario (differential drive + pinhole-depth camera), T = 200 steps, 20 random
 landmarks, float64, batch sizes B = 1, 256, 4096; modes: forward (no autograd),
-forward+backward, and forward+backward with the checkpointed unroll (``checkpoint_every``
-= c, default 20 ≈ √T). A last row trains one long sequence batch (B = 64, T = 10 000,
+forward+backward, forward+backward with the checkpointed unroll (``checkpoint_every``
+= c, default 20 ≈ √T; with and without ``return_freed_memory``), and forward and
+forward+backward in float32. A last row trains one long sequence batch (B = 64, T = 10 000,
 checkpointed every 100 steps). Each (B, T, mode) runs in a fresh subprocess so that its
 peak memory is its own. Prints a table and, with --write, stores it in
 benchmarks/RESULTS.md together with machine information.
@@ -33,6 +34,17 @@ def rss_mib() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+# Worker mode → the table's label.
+MODES = {
+    "forward": "forward",
+    "forward+backward": "forward+backward",
+    "checkpointed": "forward+backward, checkpointed",
+    "checkpointed-heap": "forward+backward, checkpointed, glibc's heap kept",
+    "forward-float32": "forward, float32",
+    "forward+backward-float32": "forward+backward, float32",
+}
+
+
 def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) -> dict:
     import torch
 
@@ -44,9 +56,10 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
     from torchekf.sim import simulate, smooth_controls
     from torchekf.spec import random_landmarks
 
+    checkpointed = mode.startswith("checkpointed")
     if mode == "checkpointed":
         return_freed_memory()  # as training does for a checkpointed unroll (torchekf.memory)
-    torch.set_default_dtype(torch.float64)
+    torch.set_default_dtype(torch.float32 if mode.endswith("float32") else torch.float64)
     cam = PinholeDepthCamera(
         random_landmarks(20, [-8.0, -8.0, 0.0], [8.0, 8.0, 2.0], seed=1),
         PinholeIntrinsics(525.0, 520.0, 320.0, 240.0),
@@ -58,7 +71,7 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
         DiagonalCovariance([0.02, 0.02, 0.01]),
         {"camera": cam},
         {"camera": DiagonalCovariance([1.5, 1.5, 0.05])},
-        checkpoint_every=every if mode == "checkpointed" else None,
+        checkpoint_every=every if checkpointed else None,
     )
     gen = torch.Generator().manual_seed(0)
     controls = smooth_controls(batch, steps, 0.1, [1.0, 0.2], [0.3, 0.3], generator=gen)
@@ -74,7 +87,7 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
     )
 
     def once() -> None:
-        if mode == "forward":
+        if mode in ("forward", "forward-float32"):
             with torch.no_grad():
                 ekf(*args, return_innovations=False)
         else:
@@ -94,8 +107,8 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
     return {
         "batch": batch,
         "steps": steps,
-        "mode": "forward+backward, checkpointed" if mode == "checkpointed" else mode,
-        "checkpoint_every": every if mode == "checkpointed" else None,
+        "mode": MODES[mode],
+        "checkpoint_every": every if checkpointed else None,
         "seconds": best,
         "steps_per_second": batch * steps / best,
         "peak_rss_mib": peak,
@@ -158,7 +171,7 @@ def main() -> None:
         return
     rows = []
     for batch in args.batches:
-        for mode in ("forward", "forward+backward", "checkpointed"):
+        for mode in MODES:
             rows.append(run_worker(batch, args.steps, mode, args.repeats, args.checkpoint_every))
     long_batch, long_steps, long_every = args.long
     rows.append(run_worker(long_batch, long_steps, "checkpointed", 1, long_every))
@@ -167,11 +180,12 @@ def main() -> None:
         "# Benchmark results",
         "",
         "`python benchmarks/bench_filter.py --write` — camera scenario (differential drive +",
-        "pinhole-depth camera), 20 landmarks, float64; best of",
+        "pinhole-depth camera), 20 landmarks, float64 unless marked; best of",
         f"{args.repeats} runs (1 run at B·T ≥ 4096 · 200) after a warm-up; peak RSS of the",
         "worker process (data and autograd graph included). c = the checkpointed unroll's",
         "chunk length (`checkpoint_every`); the checkpointed rows run with",
-        "`torchekf.memory.return_freed_memory()`, as training does for a checkpointed unroll.",
+        "`torchekf.memory.return_freed_memory()`, as training does for a checkpointed unroll,",
+        'except the row marked "glibc\'s heap kept" (the same run without it).',
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} "
         f"({info['threads']} threads), Python {info['python']}.",
@@ -188,7 +202,7 @@ def main() -> None:
             f"{r['steps_per_second']:.0f} | {per:.1f} | {r['peak_rss_mib']:.0f} |"
         )
     lines.append("")
-    lines.append(f"Mean landmarks in view per step: {rows[-2]['visible_per_step']:.2f}.")
+    lines.append(f"Mean landmarks in view per step: {rows[0]['visible_per_step']:.2f}.")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:

@@ -754,13 +754,13 @@ def _blow_up_filter(checkpoint_every: int | None = None) -> ExtendedKalmanFilter
 def test_loss_of_definiteness_names_step_sequence_sensor_and_cause(checkpoint_every, compiled):
     """The lean step lets the failed factor through as NaN; the run is then redone on
     the checked path, which names where it failed. With ``compile_step`` this model's
-    torch.func Jacobian cannot be compiled: a warning says so and the step runs eager."""
+    torch.func Jacobian is not compiled: a warning says so and the step runs eager."""
     ekf = _blow_up_filter(checkpoint_every)
     ekf.compile_step = compiled
     controls = torch.zeros(3, 5, 1)
     controls[1, 1:] = 1.0  # sequence 1 diverges from step 1 on
     initial_mean = torch.ones(3, 1, requires_grad=True)
-    warns = pytest.warns(UserWarning, match="compile_step: torch.compile cannot compile")
+    warns = pytest.warns(UserWarning, match="compile_step: .* Jacobians from torch.func")
     with pytest.raises(torch.linalg.LinAlgError) as err, warns if compiled else nullcontext():
         ekf(
             controls,

@@ -8,6 +8,7 @@ from helpers import camera_data, camera_filter, run_camera
 from torch.profiler import ProfilerActivity, profile
 
 from torchekf.filter import ExtendedKalmanFilter
+from torchekf.fisher import nll_hessian
 
 # The ops by which a tensor value reaches Python (a host synchronisation on a GPU).
 HOST_READS = ("aten::_local_scalar_dense", "aten::item", "aten::is_nonzero")
@@ -96,7 +97,7 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients():
             + [res.innovation_covs["camera"], res.masks["camera"], res.gated["camera"]]
         )
         grads.append([p.grad.clone() for p in ekf.parameters()])
-    assert ekf._compiled is not None
+    assert ekf._compiled is not None and not ekf._compile_failed  # it did compile
     for eager, compiled in zip(outputs[0] + grads[0], outputs[1] + grads[1]):
         if eager.dtype == torch.bool:
             assert torch.equal(eager, compiled)
@@ -104,3 +105,16 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients():
             scale = max(1.0, float(eager.detach().abs().max()))
             assert float((eager.detach() - compiled.detach()).abs().max()) <= 1e-12 * scale
     assert any(bool(g.abs().max() > 0) for g in grads[1])
+
+
+def test_hessian_of_a_compiled_filter_runs_it_eager():
+    """The standard errors' Hessian back-propagates twice, which a compiled step cannot:
+    :func:`torchekf.fisher.nll_hessian` runs such a filter eager (the same Hessian) and
+    leaves ``compile_step`` on."""
+    ekf = camera_filter()
+    data = camera_data(ekf, 2, 6)
+    eager, names = nll_hessian(ekf, data)
+    ekf.compile_step = True
+    again, _ = nll_hessian(ekf, data)
+    assert ekf.compile_step and ekf._compiled is None
+    assert torch.equal(eager, again) and len(names) == eager.shape[0]

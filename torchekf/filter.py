@@ -812,6 +812,20 @@ class ExtendedKalmanFilter(nn.Module):
                 innov_covs.append(res.innovation_cov)
         return (mean, cov, ll, nis, count, *used, *gated, *innovations, *innov_covs)
 
+    def _generic_jacobians(self) -> list[str]:
+        """The models (by their module path) that use the base classes' ``torch.func``
+        Jacobian instead of an analytic one (a failed trace of torch.func inside
+        torch.compile can leave autograd's state broken, so these are not tried)."""
+        return [
+            f"{type(module).__name__} ({name or 'the filter'})"
+            for name, module in self.named_modules()
+            if (isinstance(module, MotionModel) and type(module).jacobian is MotionModel.jacobian)
+            or (
+                isinstance(module, ObservationModel)
+                and type(module).jacobian is ObservationModel.jacobian
+            )
+        ]
+
     def __getstate__(self) -> dict:
         # A compiled step is bound to this instance: a copy or an unpickled filter
         # compiles its own.
@@ -823,6 +837,15 @@ class ExtendedKalmanFilter(nn.Module):
         cannot capture (e.g. a model whose Jacobian comes from ``torch.func``) warns once
         and runs uncompiled from then on, with the same results."""
         if self._compiled is None:
+            generic = self._generic_jacobians()
+            if generic:
+                warnings.warn(
+                    f"compile_step: {', '.join(generic)} take their Jacobians from torch.func, "
+                    "which torch.compile cannot capture inside the filter's step; running it "
+                    "uncompiled",
+                    stacklevel=3,
+                )
+                self._compile_failed = True
             self._compiled = torch.compile(self._step, dynamic=False)
 
         def run(*args: object) -> tuple[Tensor, ...]:

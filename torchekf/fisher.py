@@ -30,7 +30,8 @@ not converged); it is flagged as well.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -120,21 +121,36 @@ def nll_hessian(
     batch = data["controls"].shape[0]
     step = batch if chunk is None else int(chunk)
     hess = flat0.new_zeros(flat0.numel(), flat0.numel())
-    for start in range(0, batch, step):
-        flat = flat0.clone().requires_grad_(True)
-        parts = torch.split(flat, sizes)
-        override = {n: part.reshape(s) for (n, _), part, s in zip(params, parts, shapes)}
-        value = loss(_Substituted(ekf, override), data, slice(start, start + step))
-        (grad,) = torch.autograd.grad(value, flat, create_graph=True)
-        for i in range(flat.numel()):
-            if active is not None and not active[i]:
-                continue
-            if not grad[i].requires_grad:
-                continue  # L is linear in θ_i here: that row of H is 0
-            (row,) = torch.autograd.grad(grad[i], flat, retain_graph=True, allow_unused=True)
-            if row is not None:
-                hess[i] += row.detach()
+    with _uncompiled(ekf):
+        for start in range(0, batch, step):
+            flat = flat0.clone().requires_grad_(True)
+            parts = torch.split(flat, sizes)
+            override = {n: part.reshape(s) for (n, _), part, s in zip(params, parts, shapes)}
+            value = loss(_Substituted(ekf, override), data, slice(start, start + step))
+            (grad,) = torch.autograd.grad(value, flat, create_graph=True)
+            for i in range(flat.numel()):
+                if active is not None and not active[i]:
+                    continue
+                if not grad[i].requires_grad:
+                    continue  # L is linear in θ_i here: that row of H is 0
+                (row,) = torch.autograd.grad(grad[i], flat, retain_graph=True, allow_unused=True)
+                if row is not None:
+                    hess[i] += row.detach()
     return 0.5 * (hess + hess.T), names
+
+
+@contextmanager
+def _uncompiled(ekf) -> Iterator[None]:
+    """Run ``ekf`` with its step uncompiled: a compiled step has no double backward,
+    which the Hessian needs."""
+    compiled = getattr(ekf, "compile_step", False)
+    if compiled:
+        ekf.compile_step = False
+    try:
+        yield
+    finally:
+        if compiled:
+            ekf.compile_step = True
 
 
 class _Substituted:
