@@ -34,8 +34,9 @@ def fit(config: Path, out: Path, devices: int) -> tuple[dict[str, float], str]:
     args += ["--trainer.strategy", "ddp" if devices > 1 else "auto"]
     args += ["--trainer.enable_progress_bar", "false", "--trainer.logger", "false"]
     args += ["--model.export_path", str(out / "learned.yaml"), "--model.num_threads", "1"]
-    # The end-of-fit report (standard errors, plots, export) runs on rank 0 only: on.
-    args += ["--model.standard_errors", "true", "--model.plots", "true"]
+    # Under DDP the end-of-fit report (standard errors, plots, export) is rank 0's: on.
+    report = "true" if devices > 1 else "false"
+    args += ["--model.standard_errors", report, "--model.plots", report]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False

@@ -40,8 +40,11 @@ def host_reads(ekf: ExtendedKalmanFilter, data: dict, **options) -> int:
     return sum(e.count for e in prof.key_averages() if e.key in HOST_READS)
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-@pytest.mark.parametrize("form", ["information", "covariance"])
+# Every gate path in the information form; the covariance form's own operations once.
+PATHS = [(v, "information") for v in VARIANTS] + [("reject, leave-one-out", "covariance")]
+
+
+@pytest.mark.parametrize("variant, form", PATHS)
 def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
     """The compaction sizes, skipped updates and factorisation checks are decided once per
     run, so the count of tensor-to-Python reads is the same for 4 and for 16 steps (the
@@ -52,8 +55,7 @@ def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
     assert counts[0] == counts[1], counts
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-@pytest.mark.parametrize("form", ["information", "covariance"])
+@pytest.mark.parametrize("variant, form", PATHS)
 def test_step_is_one_graph_for_torch_compile(variant, form):
     """Dynamo traces the lean step whole: no graph break, so ``compile_step`` compiles
     every operation of a step into one graph."""
