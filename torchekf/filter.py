@@ -91,7 +91,9 @@ def cholesky_with_jitter(mat: Tensor, name: str, checked: bool = True) -> Tensor
     1e-12·trace/d (float64) or 1e-6·trace/d (lower precision), which only matters once
     P has lost definiteness; if that fails too, raise :class:`FilterDivergenceError`
     naming ``name`` and the failed batch indices (the unroll adds the step). A factor
-    with an inf/NaN diagonal (an overflowed ``mat``) counts as a failure."""
+    with an inf/NaN diagonal (an overflowed ``mat``) counts as a failure. With
+    ``checked=False`` (the lean step) nothing is read back to the host: the factor of a
+    failed matrix is NaN, without a retry."""
     chol, info = torch.linalg.cholesky_ex(mat)
     failed = _failed(chol, info)
     if not checked:
@@ -233,6 +235,12 @@ def update(
         gate_statistic: the d_i² the gate compares with γ: ``"predicted"`` (against
             S_i, above) or ``"leave_one_out"`` (against the update by the step's other
             blocks, :func:`leave_one_out_mahalanobis`; one more update's cost).
+        num_kept: the compaction size K' (at least the most measured blocks of any
+            sample; 0 skips the update), decided by the caller without reading the
+            mask back to the host; None: read from the mask here (a host read).
+        checked: True: a Cholesky factorisation that fails even with jitter raises
+            :class:`~torchekf.errors.FilterDivergenceError`; False (the lean step): it
+            gives NaN in its samples' outputs, with no host read (the caller checks).
 
     Returns:
         :class:`UpdateResult`.
@@ -466,7 +474,9 @@ def _information_form(
 
     Args: cov P ``(B, d, d)``, jac H ``(B, K, m, d)``, innov √w_i y_i ``(B, K, m)`` (0
     where unused), weight √w_i ``(B, K)`` (m_i for a plain update: 1 used, 0 unused;
-    a block with √w_i is updated with R / w_i), noise_chol L_R ``(m, m)``.
+    a block with √w_i is updated with R / w_i), noise_chol L_R ``(m, m)``, checked
+    (True: a failed factorisation raises; False, the lean step: it gives NaN, with no
+    read back to the host).
 
     Returns:
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
