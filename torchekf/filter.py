@@ -856,6 +856,12 @@ class ExtendedKalmanFilter(nn.Module):
                     stacklevel=3,
                 )
                 self._compile_failed = True
+            # torch's own lowering code raises this deprecation: nothing a user can act on.
+            warnings.filterwarnings(
+                "ignore",
+                message=r"`torch\._prims_common\.check` is deprecated",
+                category=FutureWarning,
+            )
             self._compiled = torch.compile(self._step, dynamic=False)
 
         def run(*args: object) -> tuple[Tensor, ...]:
