@@ -256,9 +256,7 @@ def update(
     _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
     _check_shape("cov", cov, (batch, d, d), "B, d, d")
     _check_shape("measurement", measurement, (batch, None, model.measurement_dim), "B, K, m")
-    present = torch.isfinite(measurement).all(-1)
-    if mask is not None:
-        present = present & mask
+    present = measured_blocks(measurement, mask)
     num_blocks = present.shape[-1]
     kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
     if kept == 0:
@@ -318,6 +316,15 @@ def update(
         if innov_cov is not None:
             innov_cov = _scatter_blocks(innov_cov, index, num_blocks)
     return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used, gated)
+
+
+def measured_blocks(measurement: Tensor, mask: Tensor | None) -> Tensor:
+    """Where a block is measured: all its entries finite and, if given, ``mask`` true.
+
+    Args: measurement ``(*S, K, m)``, mask ``(*S, K)`` or None. Returns: ``(*S, K)``.
+    """
+    present = torch.isfinite(measurement).all(-1)
+    return present if mask is None else present & mask
 
 
 @torch.no_grad()
@@ -966,9 +973,7 @@ class ExtendedKalmanFilter(nn.Module):
         # measures at step t; 0 skips the update.
         kept = {}
         for name in order:
-            present = torch.isfinite(measurements[name]).all(-1)
-            if name in masks:
-                present = present & masks[name]
+            present = measured_blocks(measurements[name], masks.get(name))
             kept[name] = present.sum(-1).amax(0).tolist()
             if self.compile_step and max(kept[name]) > 0:
                 # One fixed size: a compiled step is built once per distinct shape.
