@@ -8,6 +8,7 @@ import torch
 import yaml
 from helpers import CONFIG_DIR, camera_data, camera_filter, run_camera
 
+from torchekf.fisher import nll_hessian
 from torchekf.spec import ConfigError, build_filter, filter_spec
 
 
@@ -44,6 +45,37 @@ def test_checkpointed_values_and_gradients_equal_the_plain_ones(every):
     for name, grad in g_plain.items():
         assert grad.abs().sum() > 0
         torch.testing.assert_close(g_chunked[name], grad, rtol=1e-10, atol=1e-12)
+
+
+def test_checkpointed_gradients_reach_the_inputs_and_second_derivatives_are_refused():
+    """The chunks differentiate w.r.t. the run's inputs (controls, measurements, initial
+    belief) as well as the models' parameters. A chunk has no double backward: asking
+    for one raises, and the observed information runs the unroll plainly (the same
+    Hessian)."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=2, steps=9)
+    names = ("controls", "meas_camera", "initial_mean", "initial_cov")
+    grads = []
+    for every in (None, 4):
+        ekf.checkpoint_every = every
+        inputs = {k: v.clone().requires_grad_(k in names) for k, v in data.items()}
+        inputs["meas_camera"] = inputs["meas_camera"].nan_to_num(0.0).detach().requires_grad_()
+        out = run_camera(ekf, inputs)
+        loss = out.log_likelihood.sum() + out.mean.pow(2).sum()
+        grads.append(torch.autograd.grad(loss, [inputs[k] for k in names]))
+    for name, a, b in zip(names, *grads):
+        assert a.abs().max() > 0, name
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
+    loss = run_camera(ekf, data).log_likelihood.sum()
+    with pytest.raises(RuntimeError, match="checkpointed unroll .* has no second derivatives"):
+        torch.autograd.grad(loss, ekf.process_noise.log_std, create_graph=True)
+    hessians = []
+    for every in (None, 4):
+        ekf.checkpoint_every = every
+        hessians.append(nll_hessian(ekf, data)[0])
+    assert ekf.checkpoint_every == 4
+    assert hessians[0].abs().max() > 0
+    torch.testing.assert_close(hessians[1], hessians[0], rtol=0, atol=0)
 
 
 def _saved_bytes(ekf, data) -> int:

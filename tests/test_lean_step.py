@@ -7,7 +7,7 @@ import torch._dynamo
 from helpers import camera_data, camera_filter, run_camera
 from torch.profiler import ProfilerActivity, profile
 
-from torchekf.filter import ExtendedKalmanFilter
+from torchekf.filter import ExtendedKalmanFilter, measured_blocks, packed_blocks
 from torchekf.fisher import nll_hessian
 
 # The ops by which a tensor value reaches Python (a host synchronisation on a GPU).
@@ -58,9 +58,13 @@ def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
 @pytest.mark.parametrize("variant, form", PATHS)
 def test_step_is_one_graph_for_torch_compile(variant, form):
     """Dynamo traces the lean step whole: no graph break, so ``compile_step`` compiles
-    every operation of a step into one graph."""
+    every operation of a step into one graph (the information form's step packed, with
+    the fixed-size padding of ``compile_step``; the covariance form's padded)."""
     ekf = VARIANTS[variant]()
     data = camera_data(ekf, 3, 2)
+    present = measured_blocks(data["meas_camera"], data["mask_camera"])
+    blocks, live = packed_blocks(present, [form == "information"] * 2, fixed=True)[0]
+    assert (blocks is None) == (form == "covariance")
     order = ("camera",)
     chol = ekf.measurement_noise["camera"].cholesky()
     explanation = torch._dynamo.explain(ekf._step)(
@@ -74,6 +78,8 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
         float(data["dt"]),
         order,
         (5,),
+        (blocks,),
+        (live,),
         True,
         form,
         False,

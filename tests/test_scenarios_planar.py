@@ -73,9 +73,9 @@ def test_encoder_range_bearing_learns_wheel_diameter_axle_and_noise_on_a_reduced
     motion = cli.model.ekf.motion
     # The summary table has no wheel diameter (report.parameter_values lists only
     # wheelbase and axle_length), so D is read from the learned model itself.
-    assert float(motion.wheel_diameter) == pytest.approx(true["wheel_diameter"], rel=0.01)
-    assert float(motion.axle_length) == pytest.approx(true["axle_length"], rel=0.01)
+    assert float(motion.wheel_diameter.detach()) == pytest.approx(true["wheel_diameter"], rel=0.01)
+    assert float(motion.axle_length.detach()) == pytest.approx(true["axle_length"], rel=0.01)
     assert cli.model.summary["learned"]["motion.axle_length"] == pytest.approx(
-        float(motion.axle_length)
+        float(motion.axle_length.detach())
     )
     check_noise_and_rmse(cli.model.summary)

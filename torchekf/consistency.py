@@ -117,6 +117,7 @@ def run_per_sensor(
     masks = masks or {}
     process_cov = ekf.process_noise.matrix()
     chols = {name: ekf.measurement_noise[name].cholesky() for name in measurements}
+    kept, packed = ekf.update_schedule(measurements, masks, tuple(measurements))
     mean, cov = initial_mean, initial_cov
     means, covs = [], []
     nis: dict[str, list[Tensor]] = {name: [] for name in measurements}
@@ -133,6 +134,9 @@ def run_per_sensor(
                 z[:, t],
                 mask,
                 return_innovation_cov=False,
+                num_kept=kept[name][t],
+                blocks=packed[name][t][0],
+                live=packed[name][t][1],
             )
             mean, cov = res.mean, res.cov
             nis[name].append(res.nis)

@@ -193,6 +193,8 @@ def update(
     gate_mode: str = "reject",
     gate_statistic: str = "predicted",
     num_kept: int | None = None,
+    blocks: Tensor | None = None,
+    live: Tensor | None = None,
     checked: bool = True,
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
@@ -238,6 +240,15 @@ def update(
         num_kept: the compaction size K' (at least the most measured blocks of any
             sample; 0 skips the update), decided by the caller without reading the
             mask back to the host; None: read from the mask here (a host read).
+        blocks: the *packed* update (information form): the measured blocks as
+            (sample, block) pairs, long ``(N, 2)``, each block one row of the update's
+            tensors (:class:`BlockRows`), so that its cost follows the N blocks
+            measured, not B·K'. It replaces ``mask``, ``num_kept``, ``compact`` and
+            ``form``: the listed blocks must be measured (finite); a row's own validity
+            (e.g. in front of the camera) still applies. The result is that of the
+            padded update. None: padded.
+        live: with ``blocks``, bool ``(N,)``: false for padding rows (fixed shapes for
+            ``torch.compile``), which change nothing; None: all live.
         checked: True: a Cholesky factorisation that fails even with jitter raises
             :class:`~torchekf.errors.FilterDivergenceError`; False (the lean step): it
             gives NaN in its samples' outputs, with no host read (the caller checks).
@@ -256,36 +267,50 @@ def update(
     _check_shape("mean", mean, (batch, model.state_space.dim), "B, n")
     _check_shape("cov", cov, (batch, d, d), "B, d, d")
     _check_shape("measurement", measurement, (batch, None, model.measurement_dim), "B, K, m")
-    present = measured_blocks(measurement, mask)
-    num_blocks = present.shape[-1]
-    kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
-    if kept == 0:
-        # Nothing measured at this step in any sample (e.g. a slower sensor's off-steps).
-        return _no_update(mean, cov, measurement, return_innovation_cov)
+    num_blocks = measurement.shape[1]
     index = None
-    if compact and num_blocks > 1:
-        # Only the measured landmarks of this step enter: K' = the most any sample has.
-        if kept < num_blocks:
+    if blocks is not None:
+        # Packed: one row per listed block (K = 1), its sample's state gathered.
+        _check_shape("blocks", blocks, (None, 2), "N, 2 (sample, block)")
+        if blocks.shape[0] == 0:
+            return _no_update(mean, cov, measurement, return_innovation_cov)
+        sample, block = blocks.unbind(-1)
+        rows = BlockRows(batch, sample)
+        index = block[:, None]
+        present = torch.ones_like(index, dtype=torch.bool) if live is None else live[:, None]
+        measurement = measurement[sample, block][:, None]
+        pred, jac, valid = model.predict(mean.index_select(0, sample), index)
+        use_covariance = False
+    else:
+        rows = BlockRows(batch)
+        present = measured_blocks(measurement, mask)
+        kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
+        if kept == 0:
+            # Nothing measured at this step in any sample (e.g. a slower sensor's off-steps).
+            return _no_update(mean, cov, measurement, return_innovation_cov)
+        if compact and num_blocks > 1 and kept < num_blocks:
+            # Only the measured landmarks of this step enter: K' = the most any sample has.
             index = torch.argsort(present.to(torch.int8), dim=-1, descending=True, stable=True)
             index = index[:, :kept]
             present = torch.gather(present, 1, index)
             measurement = gather_blocks(measurement, index)
-    pred, jac, valid = model.predict(mean, index)
+        pred, jac, valid = model.predict(mean, index)
+        use_covariance = form == "covariance" or (
+            form == "auto" and present.shape[1] * model.measurement_dim < d
+        )
     used = valid & present
     gated = torch.zeros_like(used)
     root_w = used.to(mean.dtype)
     trimmed = None
-    use_covariance = form == "covariance" or (
-        form == "auto" and used.shape[1] * model.measurement_dim < d
-    )
     solve = _covariance_form if use_covariance else _information_form
     if gate_threshold is not None:
         r = noise_chol @ noise_chol.mT
-        s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac) + r
+        cov_rows = rows.of_samples(cov)
+        s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov_rows, jac) + r
         distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
         if gate_statistic == "leave_one_out":
             distance = _leave_one_out_distance(
-                solve, cov, jac, pred, measurement, used, model, noise_chol, distance, checked
+                solve, cov, jac, pred, measurement, used, model, noise_chol, distance, checked, rows
             )
         used, root_w, gated, trimmed = apply_gate(
             used, distance, s_blocks, gate_threshold, gate_mode
@@ -296,26 +321,62 @@ def update(
     z = torch.where(used[..., None], measurement, pred.detach())
     innov = model.measurement_space.local(pred, z) * weight[..., None]
     m = innov.shape[-1]
-    count = weight.sum(-1) * m
+    count = rows.to_samples(weight.sum(-1)) * m
     new_delta, new_cov, nis, logdet_s = solve(
-        cov, jac, innov * root_w[..., None], root_w, noise_chol, checked
+        cov, jac, innov * root_w[..., None], root_w, noise_chol, checked, rows
     )
     new_mean = model.state_space.normalize(model.state_space.retract(mean, new_delta))
     log_lik = -0.5 * (nis + logdet_s + count * math.log(2.0 * math.pi))
     if trimmed is not None:
-        log_lik = log_lik + trimmed
+        log_lik = log_lik + rows.to_samples(trimmed)
 
     innov_cov = None
     if return_innovation_cov:
-        hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov, jac)
+        hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, rows.of_samples(cov), jac)
         innov_cov = symmetrize(hph + noise_chol @ noise_chol.mT) * weight[..., None, None]
     if index is not None:
-        innov = _scatter_blocks(innov, index, num_blocks)
-        used = _scatter_blocks(used, index, num_blocks)
-        gated = _scatter_blocks(gated, index, num_blocks)
-        if innov_cov is not None:
-            innov_cov = _scatter_blocks(innov_cov, index, num_blocks)
+        outs = [innov, used, gated] + ([] if innov_cov is None else [innov_cov])
+        if blocks is None:
+            outs = [_scatter_blocks(x, index, num_blocks) for x in outs]
+        else:
+            outs = [_unpack_blocks(x, blocks, batch, num_blocks, live is not None) for x in outs]
+        innov, used, gated = outs[:3]
+        innov_cov = outs[3] if innov_cov is not None else None
     return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used, gated)
+
+
+def packed_blocks(
+    present: Tensor, pack: list[bool], fixed: bool = False
+) -> list[tuple[Tensor | None, Tensor | None]]:
+    """The packed update's blocks of each step, from a whole run's mask (one host read).
+
+    Args:
+        present: the measured blocks ``(B, T, K)``.
+        pack: per step, whether it runs packed.
+        fixed: pad every packed step to the same N (the most any step has) with live
+            false rows, for ``torch.compile``'s fixed shapes.
+
+    Returns:
+        Per step t: ``(blocks (N_t, 2), live (N_t,) or None)``, the (sample, block) pairs
+        measured at t in sample order (:func:`update`'s ``blocks``); ``(None, None)``
+        where the step is not packed.
+    """
+    steps = present.shape[1]
+    if not any(pack):
+        return [(None, None)] * steps
+    pairs = torch.nonzero(present.transpose(0, 1))  # (t, b, k), sorted by t
+    counts = torch.bincount(pairs[:, 0], minlength=steps)
+    per_step = pairs[:, 1:].split(counts.tolist())
+    if not fixed:
+        return [(p, None) if on else (None, None) for p, on in zip(per_step, pack)]
+    width = max([len(p) for p, on in zip(per_step, pack) if on], default=0)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(len(pairs), device=pairs.device) - starts[pairs[:, 0]]
+    table = pairs.new_zeros(steps, width, 2)
+    table[pairs[:, 0], slot] = pairs[:, 1:]
+    live = torch.zeros(steps, width, dtype=torch.bool, device=pairs.device)
+    live[pairs[:, 0], slot] = True
+    return [(table[t], live[t]) if on else (None, None) for t, on in enumerate(pack)]
 
 
 def measured_blocks(measurement: Tensor, mask: Tensor | None) -> Tensor:
@@ -350,15 +411,17 @@ def block_mahalanobis(
 
 @torch.no_grad()
 def _leave_one_out_distance(
-    solve, cov, jac, pred, measurement, used, model, noise_chol, predicted, checked=True
+    solve, cov, jac, pred, measurement, used, model, noise_chol, predicted, checked=True, rows=None
 ) -> Tensor:
-    """:func:`leave_one_out_mahalanobis` for :func:`update`'s blocks (detached)."""
+    """:func:`leave_one_out_mahalanobis` for :func:`update`'s blocks (detached; ``rows``
+    their :class:`BlockRows`, None: padded)."""
+    rows = rows or BlockRows(cov.shape[0])
     weight = used.to(cov.dtype)
     z = torch.where(used[..., None], measurement, pred)
     y = model.measurement_space.local(pred, z) * weight[..., None]
-    delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol, checked)
-    residual = y - torch.einsum("bkmd,bd->bkm", jac, delta)
-    hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, post_cov, jac)
+    delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol, checked, rows)
+    residual = y - torch.einsum("bkmd,bd->bkm", jac, rows.of_samples(delta))
+    hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, rows.of_samples(post_cov), jac)
     return leave_one_out_mahalanobis(residual, noise_chol @ noise_chol.mT - hph, used, predicted)
 
 
@@ -469,6 +532,34 @@ def removed_logdet(root_w: Tensor, m: int, logdet_r: Tensor) -> Tensor:
     return torch.where(root_w > 0, scaled, logdet_r).sum(-1)
 
 
+class BlockRows:
+    """How an update's per-block tensors ``(N, K, …)`` map to the batch's B samples.
+
+    *Padded* (``sample`` None): one row per sample (N = B) holding K blocks, unmeasured
+    ones masked. *Packed*: one row per measured block (K = 1), ``sample[i]`` the sample
+    of row i, so that the work is proportional to the blocks measured, not to B times
+    the most any sample measures.
+
+    Args:
+        num_samples: B.
+        sample: the sample of each row, long ``(N,)``; None for padded.
+    """
+
+    def __init__(self, num_samples: int, sample: Tensor | None = None) -> None:
+        self.num_samples = num_samples
+        self.sample = sample
+
+    def of_samples(self, x: Tensor) -> Tensor:
+        """A per-sample tensor ``(B, …)`` at each row, ``(N, …)``."""
+        return x if self.sample is None else x.index_select(0, self.sample)
+
+    def to_samples(self, x: Tensor) -> Tensor:
+        """Per-row values ``(N, …)`` summed per sample, ``(B, …)``."""
+        if self.sample is None:
+            return x
+        return x.new_zeros((self.num_samples,) + x.shape[1:]).index_add(0, self.sample, x)
+
+
 def _information_form(
     cov: Tensor,
     jac: Tensor,
@@ -476,38 +567,48 @@ def _information_form(
     weight: Tensor,
     noise_chol: Tensor,
     checked: bool = True,
+    rows: BlockRows | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Square-root information update (module docstring).
+    """Square-root information update (module docstring), with the blocks' sums
+    Λ = Σ_i m_i H_iᵀ R⁻¹ H_i and η = Σ_i m_i H_iᵀ R⁻¹ y_i formed per sample first, so
+    that A = I + L_Pᵀ Λ L_P and c = C⁻¹ L_Pᵀ η.
 
-    Args: cov P ``(B, d, d)``, jac H ``(B, K, m, d)``, innov √w_i y_i ``(B, K, m)`` (0
-    where unused), weight √w_i ``(B, K)`` (m_i for a plain update: 1 used, 0 unused;
+    Args: cov P ``(B, d, d)``, jac H ``(N, K, m, d)``, innov √w_i y_i ``(N, K, m)`` (0
+    where unused), weight √w_i ``(N, K)`` (m_i for a plain update: 1 used, 0 unused;
     a block with √w_i is updated with R / w_i), noise_chol L_R ``(m, m)``, checked
     (True: a failed factorisation raises; False, the lean step: it gives NaN, with no
-    read back to the host).
+    read back to the host), rows: the blocks' :class:`BlockRows` (None: padded, N = B).
 
     Returns:
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks.
     """
-    batch, d, m = cov.shape[0], cov.shape[-1], innov.shape[-1]
+    rows = rows or BlockRows(cov.shape[0])
+    d, m = cov.shape[-1], innov.shape[-1]
     chol_p = cholesky_with_jitter(cov, "the predicted covariance P", checked)
-    # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not B·K tiny solves.
+    # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not N·K tiny solves.
     eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
     inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
-    white_y = torch.einsum("ij,bkj->bki", inv_chol_r, innov)
-    white_h = torch.einsum("ij,bkjd->bkid", inv_chol_r, jac) * weight[..., None, None]
-    g = white_h.reshape(batch, -1, d) @ chol_p
+    white_y = torch.einsum("ij,nkj->nki", inv_chol_r, innov)
+    white_h = torch.einsum("ij,nkjd->nkid", inv_chol_r, jac) * weight[..., None, None]
+    flat_h = white_h.reshape(white_h.shape[0], -1, d)
+    lam = rows.to_samples(flat_h.mT @ flat_h)
+    eta = rows.to_samples((flat_h.mT @ white_y.reshape(white_h.shape[0], -1, 1))[..., 0])
     eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
-    info = symmetrize(eye + g.mT @ g)
+    info = symmetrize(eye + chol_p.mT @ lam @ chol_p)
     chol_a = cholesky_with_jitter(info, "I + GᵀG", checked)
-    b = (g.mT @ white_y.reshape(batch, -1, 1))[..., 0]
-    c = torch.linalg.solve_triangular(chol_a, b[..., None], upper=False)
+    b = chol_p.mT @ eta[..., None]
+    c = torch.linalg.solve_triangular(chol_a, b, upper=False)
     w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
     delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
-    nis = white_y.pow(2).sum((-1, -2)) - c[..., 0].pow(2).sum(-1)
-    logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
     k = weight.shape[-1]
-    return delta, w_t.mT @ w_t, nis, logdet_a + k * logdet_r - removed_logdet(weight, m, logdet_r)
+    per_row = torch.stack(
+        (white_y.pow(2).sum((-1, -2)), k * logdet_r - removed_logdet(weight, m, logdet_r)), -1
+    )
+    yy, logdet_blocks = rows.to_samples(per_row).unbind(-1)
+    nis = yy - c[..., 0].pow(2).sum(-1)
+    logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return delta, w_t.mT @ w_t, nis, logdet_a + logdet_blocks
 
 
 def _covariance_form(
@@ -517,15 +618,18 @@ def _covariance_form(
     weight: Tensor,
     noise_chol: Tensor,
     checked: bool = True,
+    rows: BlockRows | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Joseph-form update with the stacked K·m innovation (module docstring).
 
-    Args: as :func:`_information_form`.
+    Args: as :func:`_information_form`; the blocks padded (one row per sample).
 
     Returns:
         ``(δ (B, d), P⁺ (B, d, d), yᵀS⁻¹y (B,), log det S (B,))``, S of the used blocks
         (the stacked S also holds R for the unused ones; their log det R is removed).
     """
+    if rows is not None and rows.sample is not None:
+        raise ValueError("the covariance form stacks each sample's blocks: pass them padded")
     batch, k, m = innov.shape
     d = cov.shape[-1]
     h = (jac * weight[..., None, None]).reshape(batch, k * m, d)
@@ -557,6 +661,16 @@ def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
     out = blocks.new_zeros((blocks.shape[0], num_blocks) + extra)
     idx = index.reshape(index.shape + (1,) * len(extra)).expand(*index.shape, *extra)
     return out.scatter(1, idx, blocks)
+
+
+def _unpack_blocks(
+    rows: Tensor, blocks: Tensor, num_samples: int, num_blocks: int, padded: bool
+) -> Tensor:
+    """The packed update's rows ``(N, 1, *E)`` back into zeros ``(B, K, *E)`` at their
+    (sample, block) pairs ``(N, 2)``. ``padded``: padding rows point at a real block, so
+    their zeros are added rather than written over it."""
+    out = rows.new_zeros((num_samples, num_blocks) + rows.shape[2:])
+    return out.index_put(tuple(blocks.unbind(-1)), rows[:, 0], accumulate=padded)
 
 
 def _no_update(mean: Tensor, cov: Tensor, measurement: Tensor, with_cov: bool) -> UpdateResult:
@@ -780,6 +894,8 @@ class ExtendedKalmanFilter(nn.Module):
         dt: float,
         order: tuple[str, ...],
         kept: tuple[int, ...],
+        blocks: tuple[Tensor | None, ...],
+        lives: tuple[Tensor | None, ...],
         return_innovations: bool,
         update_form: str,
         checked: bool,
@@ -788,8 +904,9 @@ class ExtendedKalmanFilter(nn.Module):
         (so that ``torch.compile`` captures it whole when ``checked`` is False).
 
         Args: x ``(B, n)``, P ``(B, d, d)``, u_t ``(B, du)``, per sensor of ``order``
-        z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)`` and K'_t; Q
-        ``(d, d)``.
+        z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)``, K'_t, and the
+        packed update's (sample, block) pairs ``(N_t, 2)`` with their live flags
+        ``(N_t,)`` (None: padded, see :func:`update`); Q ``(d, d)``.
 
         Returns:
             ``(x⁺, P⁺, log p(y_t), NIS, count, *used, *gated, *innovations, *S)``.
@@ -800,7 +917,9 @@ class ExtendedKalmanFilter(nn.Module):
         count = torch.zeros_like(ll)
         gates = self.active_gates()
         used, gated, innovations, innov_covs = [], [], [], []
-        for name, z, mask, chol, num_kept in zip(order, measurements, masks, chols, kept):
+        for name, z, mask, chol, num_kept, pairs, live in zip(
+            order, measurements, masks, chols, kept, blocks, lives
+        ):
             try:
                 res = update(
                     mean,
@@ -815,6 +934,8 @@ class ExtendedKalmanFilter(nn.Module):
                     gate_mode=self.gate_modes.get(name, "reject"),
                     gate_statistic=self.gate_statistics.get(name, "predicted"),
                     num_kept=num_kept,
+                    blocks=pairs,
+                    live=live,
                     checked=checked,
                 )
             except FilterDivergenceError as err:
@@ -968,17 +1089,8 @@ class ExtendedKalmanFilter(nn.Module):
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
         order = tuple(name for name in self.sensors if name in measurements)
-        # Compaction sizes from the masks, once, before the loop (one host sync per
-        # sensor instead of two per sensor and step): K'_t = the most blocks any sample
-        # measures at step t; 0 skips the update.
-        kept = {}
-        for name in order:
-            present = measured_blocks(measurements[name], masks.get(name))
-            kept[name] = present.sum(-1).amax(0).tolist()
-            if self.compile_step and max(kept[name]) > 0:
-                # One fixed size: a compiled step is built once per distinct shape.
-                kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
-        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, kept)
+        kept, packed = self.update_schedule(measurements, masks, order, update_form)
+        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, kept, packed)
         result = self._unroll(*args, return_innovations, update_form, checked=False)
         if not bool(torch.isfinite(result.log_likelihood).all()):
             # A factorisation failed (or a model returned inf/NaN) somewhere: redo the run
@@ -986,6 +1098,47 @@ class ExtendedKalmanFilter(nn.Module):
             # FilterDivergenceError naming the step, the sensor and the sequences.
             result = self._unroll(*args, return_innovations, update_form, checked=True)
         return result
+
+    def update_schedule(
+        self,
+        measurements: Mapping[str, Tensor],
+        masks: Mapping[str, Tensor],
+        order: tuple[str, ...],
+        update_form: str = "auto",
+    ) -> tuple[dict[str, list[int]], dict[str, list[tuple[Tensor | None, Tensor | None]]]]:
+        """How each sensor's update runs at each step, decided from the masks once,
+        before the time loop (one host read per sensor for the sizes and one for the
+        packed blocks, instead of reads at every step).
+
+        Args:
+            measurements: sensor → z ``(B, T, K, m)``.
+            masks: sensor → bool ``(B, T, K)`` (absent: all measured).
+            order: the sensors to schedule.
+            update_form: as :meth:`forward`.
+
+        Returns:
+            ``(kept, packed)``: per sensor and step, K'_t = the most blocks any sample
+            measures (0 skips the update; with ``compile_step`` the run's most, one fixed
+            shape) and :func:`packed_blocks` — the information form's steps of a sensor
+            with several blocks run packed (one row per measured block, not B·K'), the
+            covariance form's stay padded (it stacks each sample's blocks).
+        """
+        kept, packed = {}, {}
+        for name in order:
+            z = measurements[name]
+            present = measured_blocks(z, masks.get(name))
+            kept[name] = present.sum(-1).amax(0).tolist()
+            if self.compile_step and max(kept[name]) > 0:
+                # One fixed size: a compiled step is built once per distinct shape.
+                kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
+            information = [
+                update_form == "information"
+                or (update_form == "auto" and k * z.shape[3] >= self.tangent_dim)
+                for k in kept[name]
+            ]
+            pack = [z.shape[2] > 1 and k > 0 and i for k, i in zip(kept[name], information)]
+            packed[name] = packed_blocks(present, pack, self.compile_step)
+        return kept, packed
 
     def _unroll(
         self,
@@ -997,6 +1150,7 @@ class ExtendedKalmanFilter(nn.Module):
         dt: float,
         order: tuple[str, ...],
         kept: Mapping[str, list[int]],
+        packed: Mapping[str, list[tuple[Tensor | None, Tensor | None]]],
         return_innovations: bool,
         update_form: str,
         checked: bool,
@@ -1010,24 +1164,39 @@ class ExtendedKalmanFilter(nn.Module):
         saved = order if return_innovations else ()
         step_fn = self._step if checked or not self.compile_step else self._compiled_step()
 
-        def step(t: int, carry: tuple[Tensor, ...]) -> tuple[tuple[Tensor, ...], tuple]:
+        num_sensors = len(order)
+
+        def step(
+            t: int, carry: tuple[Tensor, ...], inputs: tuple[Tensor, ...]
+        ) -> tuple[tuple[Tensor, ...], tuple]:
+            q, u, *rest = inputs
+            chol_rs, zs = tuple(rest[:num_sensors]), rest[num_sensors:]
             out = step_fn(
                 *carry,
-                controls[:, t],
-                tuple(measurements[name][:, t] for name in order),
+                u[:, t],
+                tuple(z[:, t] for z in zs),
                 tuple(masks[name][:, t] if name in masks else None for name in order),
-                process_cov,
-                chols,
+                q,
+                chol_rs,
                 dt,
                 order,
                 tuple(kept[name][t] for name in order),
+                tuple(packed[name][t][0] for name in order),
+                tuple(packed[name][t][1] for name in order),
                 return_innovations,
                 update_form,
                 checked,
             )
             return out[:2], out
 
-        _, outs = scan(step, (initial_mean, initial_cov), controls.shape[1], self.checkpoint_every)
+        _, outs = scan(
+            step,
+            (initial_mean, initial_cov),
+            controls.shape[1],
+            self.checkpoint_every,
+            inputs=(process_cov, controls, *chols, *(measurements[name] for name in order)),
+            leaves=(*self.parameters(), *self.buffers()),
+        )
         mean, cov, ll, nis, count, *rest = outs
         used, rest = rest[: len(order)], rest[len(order) :]
         gated, rest = rest[: len(gated_names)], rest[len(gated_names) :]

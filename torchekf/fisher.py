@@ -121,7 +121,7 @@ def nll_hessian(
     batch = data["controls"].shape[0]
     step = batch if chunk is None else int(chunk)
     hess = flat0.new_zeros(flat0.numel(), flat0.numel())
-    with _uncompiled(ekf):
+    with _plain_unroll(ekf):
         for start in range(0, batch, step):
             flat = flat0.clone().requires_grad_(True)
             parts = torch.split(flat, sizes)
@@ -140,17 +140,21 @@ def nll_hessian(
 
 
 @contextmanager
-def _uncompiled(ekf) -> Iterator[None]:
-    """Run ``ekf`` with its step uncompiled: a compiled step has no double backward,
-    which the Hessian needs."""
-    compiled = getattr(ekf, "compile_step", False)
-    if compiled:
+def _plain_unroll(ekf) -> Iterator[None]:
+    """Run ``ekf`` with its step uncompiled and its unroll not checkpointed: neither a
+    compiled step nor a checkpointed chunk has a double backward, which the Hessian
+    needs (and a chunk's recomputation would not see the substituted parameters)."""
+    saved = {k: getattr(ekf, k, None) for k in ("compile_step", "checkpoint_every")}
+    if saved["compile_step"]:
         ekf.compile_step = False
+    if saved["checkpoint_every"] is not None:
+        ekf.checkpoint_every = None
     try:
         yield
     finally:
-        if compiled:
-            ekf.compile_step = True
+        for key, value in saved.items():
+            if value is not None and value is not False:
+                setattr(ekf, key, value)
 
 
 class _Substituted:

@@ -451,14 +451,18 @@ class EKFSLAM(ExtendedKalmanFilter):
             map_cov[:, :size0, :size0],
         )
         process_cov = self.process_noise.matrix()
-        chols = {name: self.measurement_noise[name].cholesky() for name in measurements}
+        names = tuple(measurements)
+        chols = {name: self.measurement_noise[name].cholesky() for name in names}
         order = [name for name in self.sensors if name in measurements]
         gated_names = [name for name in order if name in self.active_gates()]
 
         def step(
-            t: int, carry: tuple[Tensor, ...]
+            t: int, carry: tuple[Tensor, ...], inputs: tuple[Tensor, ...]
         ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
             mean, lms, first, *p = carry
+            process_cov, controls, *rest = inputs
+            chols = dict(zip(names, rest[: len(names)]))
+            measurements = dict(zip(names, rest[len(names) :]))
             mean, p = self._predict(mean, p, process_cov, controls[:, t], dt)
             ll = controls.new_zeros(batch)
             nis = controls.new_zeros(batch)
@@ -499,7 +503,14 @@ class EKFSLAM(ExtendedKalmanFilter):
             return (mean, lms, first, *p), out
 
         carry = (initial_mean, landmarks, landmarks, *cov)
-        carry, outs = scan(step, carry, steps, self.checkpoint_every)
+        carry, outs = scan(
+            step,
+            carry,
+            steps,
+            self.checkpoint_every,
+            inputs=(process_cov, controls, *chols.values(), *measurements.values()),
+            leaves=(*self.parameters(), *self.buffers()),
+        )
         mean, robot_cov, lms, lm_cov, ll, nis, count, *rejected = outs
         back = torch.argsort(perm, dim=1)
         rejected = {

@@ -2,12 +2,19 @@
 
 A filter is a scan: carry_{t+1}, outputs_t = step(t, carry_t). Backpropagating through T
 steps keeps every step's intermediates (for EKF-SLAM a (B, d, d) covariance and its
-products per step). With ``checkpoint_every = c`` the steps run in chunks of c under
-``torch.utils.checkpoint``: only the carries at chunk boundaries and the (small) per-step
-outputs are kept, and each chunk is recomputed in the backward pass. Peak memory then
-grows as T/c carries plus one chunk's intermediates — with c ≈ √T, as √T — for about one
-more forward pass of compute; the gradients are the same (the same operations are
-recomputed).
+products per step). With ``checkpoint_every = c`` the steps run in chunks of c, each one
+an autograd function whose forward runs without recording (no graph, nothing saved but
+its input carry) and whose backward recomputes the chunk with recording and
+differentiates it. Peak memory then grows as T/c carries plus one chunk's
+intermediates — with c ≈ √T, as √T — for one more forward pass without recording; the
+gradients are the same (the same operations are recomputed).
+
+The step reads the run's tensors from ``inputs`` (controls, measurements, noise
+matrices) and the models' own ``leaves`` (parameters, buffers); a chunk differentiates
+w.r.t. exactly these and its carry. The recomputation runs in the backward pass, so the
+models must hold the same parameters then as in the forward pass (a
+``torch.func.functional_call`` that has returned is not seen). A chunk has no second
+derivatives (``create_graph=True`` raises): run those unrolls plainly.
 """
 
 from __future__ import annotations
@@ -16,26 +23,65 @@ from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
 
 from torchekf.errors import FilterDivergenceError
 
 __all__ = ["scan"]
 
-Step = Callable[[int, tuple[Tensor, ...]], tuple[tuple[Tensor, ...], tuple[Tensor, ...]]]
+Step = Callable[
+    [int, tuple[Tensor, ...], tuple[Tensor, ...]], tuple[tuple[Tensor, ...], tuple[Tensor, ...]]
+]
 
 
 def _run(
-    step: Step, carry: tuple[Tensor, ...], start: int, stop: int
+    step: Step, carry: tuple[Tensor, ...], inputs: tuple[Tensor, ...], start: int, stop: int
 ) -> tuple[tuple[Tensor, ...], list[tuple[Tensor, ...]]]:
     outputs = []
     for t in range(start, stop):
         try:
-            carry, out = step(t, carry)
+            carry, out = step(t, carry, inputs)
         except FilterDivergenceError as err:
             raise err.at(step=t) from None
         outputs.append(out)
     return carry, outputs
+
+
+class _Checkpointed(torch.autograd.Function):
+    """A chunk of steps: forward without recording, backward by recomputing it."""
+
+    @staticmethod
+    def forward(ctx, chunk, sizes: tuple[int, int], *tensors: Tensor) -> tuple[Tensor, ...]:
+        # Held by reference, not saved: the carry is this chunk's own, the inputs and
+        # leaves are the caller's and stay alive with the graph.
+        ctx.chunk, ctx.sizes, ctx.tensors = chunk, sizes, tensors
+        num_carry, num_inputs = sizes
+        outputs = chunk(*tensors[: num_carry + num_inputs])
+        ctx.mark_non_differentiable(*(o for o in outputs if not o.is_floating_point()))
+        return outputs
+
+    @staticmethod
+    def backward(ctx, *grad_outputs: Tensor | None) -> tuple[Tensor | None, ...]:
+        if torch.is_grad_enabled():
+            raise RuntimeError(
+                "a checkpointed unroll (checkpoint_every) has no second derivatives "
+                "(create_graph=True): run it with checkpoint_every=None"
+            )
+        needs = ctx.needs_input_grad[2:]
+        cut = sum(ctx.sizes)
+        # Carry and inputs are cut from their history, so that the recomputation's
+        # gradient stops at them (the outer graph carries it on); leaves are leaves.
+        fresh = tuple(t.detach().requires_grad_(n) for t, n in zip(ctx.tensors[:cut], needs))
+        wrt = [t for t, n in zip(fresh + ctx.tensors[cut:], needs) if n]
+        with torch.enable_grad():
+            outputs = ctx.chunk(*fresh)
+        pairs = [(o, g) for o, g in zip(outputs, grad_outputs) if g is not None and o.requires_grad]
+        grads = [None] * len(wrt)
+        if pairs and wrt:
+            grads = torch.autograd.grad(
+                [o for o, _ in pairs], wrt, [g for _, g in pairs], allow_unused=True
+            )
+        grads = iter(grads)
+        return (None, None, *(next(grads) if n else None for n in needs))
 
 
 def scan(
@@ -43,35 +89,48 @@ def scan(
     carry: Sequence[Tensor],
     num_steps: int,
     checkpoint_every: int | None = None,
+    inputs: Sequence[Tensor] = (),
+    leaves: Sequence[Tensor] = (),
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """Run ``step`` for t = 0..T−1 and stack its per-step outputs along dimension 1.
 
     Args:
-        step: ``step(t, carry) -> (carry, outputs)``, both tuples of tensors; outputs
-            have a leading batch dimension ``(B, ...)`` and the same shapes every step.
+        step: ``step(t, carry, inputs) -> (carry, outputs)``, all tuples of tensors;
+            outputs have a leading batch dimension ``(B, ...)`` and the same shapes every
+            step.
         carry: the initial carry.
         num_steps: T ≥ 1.
         checkpoint_every: chunk length c for a checkpointed backward pass (module
             docstring); None (or when no gradient is being recorded) runs plainly.
+        inputs: tensors passed to every step as they are (e.g. the whole run's
+            controls, noise matrices), which may need gradients.
+        leaves: with ``checkpoint_every``, the leaf tensors that ``step`` reads by
+            itself (the models' parameters and buffers) and that may need gradients;
+            a tensor that is neither carry, input nor leaf gets no gradient through a
+            checkpointed chunk.
 
     Returns:
         ``(final carry, outputs)`` with each output stacked to ``(B, T, ...)``.
     """
     if checkpoint_every is not None and int(checkpoint_every) < 1:
         raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
-    carry = tuple(carry)
+    carry, inputs = tuple(carry), tuple(inputs)
     if checkpoint_every is None or not torch.is_grad_enabled():
-        carry, outputs = _run(step, carry, 0, num_steps)
+        carry, outputs = _run(step, carry, inputs, 0, num_steps)
         return carry, tuple(torch.stack(o, 1) for o in zip(*outputs))
+    leaves = tuple(p for p in leaves if p.requires_grad)
+    num_carry = len(carry)
     chunks = []
     for start in range(0, num_steps, int(checkpoint_every)):
         stop = min(start + int(checkpoint_every), num_steps)
 
         def chunk(*state: Tensor, start: int = start, stop: int = stop) -> tuple[Tensor, ...]:
-            new, outputs = _run(step, state, start, stop)
+            own, given = state[:num_carry], state[num_carry:]
+            new, outputs = _run(step, own, given, start, stop)
             return (*new, *(torch.stack(o, 1) for o in zip(*outputs)))
 
-        result = checkpoint(chunk, *carry, use_reentrant=False)
-        carry, stacked = tuple(result[: len(carry)]), result[len(carry) :]
+        sizes = (num_carry, len(inputs))
+        result = _Checkpointed.apply(chunk, sizes, *carry, *inputs, *leaves)
+        carry, stacked = tuple(result[:num_carry]), result[num_carry:]
         chunks.append(stacked)
     return carry, tuple(torch.cat(parts, 1) for parts in zip(*chunks))

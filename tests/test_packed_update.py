@@ -1,0 +1,136 @@
+"""The packed update: one row per measured (sample, block) pair instead of B rows of the
+K' most blocks any sample measures. It must be the padded update exactly (values,
+outputs scattered back to every block, gradients), with every gate, with padding rows,
+and the filter must take it where the information form runs on a many-block sensor."""
+
+import pytest
+import torch
+from helpers import camera_data, camera_filter, run_camera
+
+import torchekf.filter as core
+from torchekf.filter import measured_blocks, packed_blocks, update
+
+GATES = {
+    "no gate": {},
+    "reject, predicted": {"gate_threshold": 4.0},
+    "reject, leave-one-out": {"gate_threshold": 4.0, "gate_statistic": "leave_one_out"},
+    "huber": {"gate_threshold": 2.0, "gate_mode": "huber"},
+}
+FIELDS = ("mean", "cov", "log_likelihood", "nis", "count", "innovation", "innovation_cov")
+
+
+def one_step(seed: int = 0):
+    """A camera filter and one predicted step of 5 samples with a ragged mask (5, 6, 1,
+    0 and 6 blocks measured) and outliers in samples 1 and 4."""
+    ekf = camera_filter(num_landmarks=36, full_r=True)
+    data = camera_data(ekf, batch=5, steps=3, seed=seed)
+    mean, cov = core.predict(
+        data["initial_mean"],
+        data["initial_cov"],
+        ekf.motion,
+        ekf.process_noise.matrix(),
+        data["controls"][:, 0],
+        float(data["dt"]),
+    )
+    z, mask = data["meas_camera"][:, 0].clone(), data["mask_camera"][:, 0].clone()
+    seen = [torch.nonzero(measured_blocks(z, mask)[b])[:, 0] for b in range(5)]
+    assert [len(k) for k in seen] == [6] * 5
+    mask[0, seen[0][0]] = False
+    mask[2, seen[2][1:]] = False
+    mask[3] = False  # a sample that measures nothing
+    z[1, seen[1][0], 0] += 40.0
+    z[4, seen[4][2], 1] -= 15.0
+    return ekf, mean, cov, z, mask
+
+
+def run(ekf, mean, cov, z, mask, gate, blocks=None, live=None):
+    """The update's outputs and the gradients of its log-likelihood (with a weighted
+    innovation term, so that innovations and S reach the gradient too)."""
+    modules = (ekf.sensors["camera"], ekf.measurement_noise["camera"])
+    params = [p for m in modules for p in m.parameters() if p.requires_grad]
+    assert params
+    mean = mean.detach().requires_grad_()
+    cov = cov.detach().requires_grad_()
+    res = update(
+        mean,
+        cov,
+        ekf.sensors["camera"],
+        ekf.measurement_noise["camera"].cholesky(),
+        z,
+        None if blocks is not None else mask,
+        blocks=blocks,
+        live=live,
+        **gate,
+    )
+    loss = res.log_likelihood.sum() + res.innovation.pow(2).sum() + res.innovation_cov.sum()
+    loss = loss + res.mean.pow(2).sum() + res.cov.sum()
+    grads = torch.autograd.grad(loss, [mean, cov, *params])
+    return res, grads
+
+
+@pytest.mark.parametrize("gate", GATES)
+@pytest.mark.parametrize("padding", [False, True])
+def test_packed_update_is_the_padded_update(gate, padding):
+    ekf, mean, cov, z, mask = one_step()
+    present = measured_blocks(z, mask)
+    blocks = torch.nonzero(present)
+    live = None
+    if padding:
+        # Rows that point at real blocks (one of them measured) but are not live.
+        extra = torch.tensor([[0, 0], [2, 5], [0, 0]])
+        blocks = torch.cat((blocks, extra))
+        live = torch.cat(
+            (torch.ones(len(blocks) - 3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool))
+        )
+    padded, padded_grads = run(ekf, mean, cov, z, mask, GATES[gate])
+    packed, packed_grads = run(ekf, mean, cov, z, mask, GATES[gate], blocks, live)
+    for name in FIELDS:
+        a, b = getattr(padded, name), getattr(packed, name)
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12, msg=name)
+    assert torch.equal(packed.used, padded.used) and torch.equal(packed.gated, padded.gated)
+    if gate != "no gate":
+        assert padded.gated.any()  # the gate acted
+    assert measured_blocks(z, mask).sum(-1).tolist() == [5, 6, 1, 0, 6]
+    for a, b in zip(padded_grads, packed_grads):
+        assert a.abs().max() > 0
+        torch.testing.assert_close(b, a, rtol=1e-11, atol=1e-11)
+
+
+def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
+    gen = torch.Generator().manual_seed(1)
+    present = torch.rand(4, 6, 7, generator=gen) < 0.3
+    present[:, 2] = False  # a step where nothing is measured
+    pack = [bool(present[:, t].any()) for t in range(6)]
+    pack[4] = False  # a step that stays padded
+    free = packed_blocks(present, pack)
+    fixed = packed_blocks(present, pack, fixed=True)
+    widths = [int(present[:, t].sum()) for t in range(6) if pack[t]]
+    for t in range(6):
+        if not pack[t]:
+            assert free[t] == (None, None) and fixed[t] == (None, None)
+            continue
+        expected = torch.nonzero(present[:, t])
+        blocks, live = free[t]
+        assert live is None and torch.equal(blocks, expected)
+        blocks, live = fixed[t]
+        assert blocks.shape == (max(widths), 2) and live.shape == (max(widths),)
+        assert torch.equal(blocks[live], expected) and not live[len(expected) :].any()
+    assert packed_blocks(present, [False] * 6) == [(None, None)] * 6
+
+
+@pytest.mark.parametrize(
+    "form, packs", [("auto", True), ("information", True), ("covariance", False)]
+)
+def test_filter_packs_the_information_form_of_a_many_block_sensor(monkeypatch, form, packs):
+    seen = []
+    original = core.update
+
+    def spy(*args, blocks=None, **kw):
+        seen.append(blocks is not None)
+        return original(*args, blocks=blocks, **kw)
+
+    monkeypatch.setattr(core, "update", spy)
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3, steps=6)
+    run_camera(ekf, data, update_form=form)
+    assert seen and all(s == packs for s in seen)
