@@ -772,8 +772,10 @@ class ExtendedKalmanFilter(nn.Module):
         checkpoint_every: c ≥ 1 runs the unroll in chunks of c steps with a checkpointed
             backward pass (:func:`torchekf.unroll.scan`): the same values and gradients,
             peak memory of T/c carries plus one chunk instead of all T steps'
-            intermediates, for about one more forward pass of compute. None (default):
-            a plain unroll.
+            intermediates, for one more forward pass without recording. The chunks
+            differentiate w.r.t. the run's inputs and the filter's parameters and
+            buffers (a tensor a model holds otherwise gets no gradient) and have no
+            second derivatives. None (default): a plain unroll.
         compile_step: run each time step (predict and all updates) through
             ``torch.compile``, built on the first run and kept for later runs of the same
             shapes; the compaction size of each sensor is then the most blocks any sample
