@@ -9,13 +9,12 @@ checkpointed unroll keeps a few; the heap remembers them all). A fixed threshold
 large blocks on ``mmap``, so the resident memory follows the tensors that are alive.
 
 The price is speed: every large block is then mapped afresh and its pages faulted in.
-Measured on 2 cores (camera scenarios, float64, forward+backward): EKF-SLAM with 60
-landmarks at B = 64, T = 200 takes 9.5 s instead of 4.7 s plain (peak 3.4 instead of
-4.1 GB) and 11.6 s instead of 8.4 s checkpointed every 20 steps (peak 1.0 instead of
-4.0 GB: without the fixed threshold checkpointing saves nothing); the EKF at B = 4096
-checkpointed 24.5 s instead of 14.1 s (1.5 instead of 1.9 GB). Use it where memory, not
-time, is the limit — the training entry point does so when the filter's unroll is
-checkpointed (``checkpoint_every``).
+Measured on 2 cores (camera scenarios, float64, forward+backward, checkpointed every 20
+steps): the EKF at B = 4096, T = 200 takes 7.85 s with it and 7.25 s without (peak 1.38
+and 1.47 GiB); with the earlier checkpointed unroll, which recorded the forward pass,
+EKF-SLAM with 60 landmarks at B = 64 kept 4.0 GB without it against 1.0 GB with it.
+Use it where memory, not time, is the limit — the training entry point does so when the
+filter's unroll is checkpointed (``checkpoint_every``).
 """
 
 from __future__ import annotations
