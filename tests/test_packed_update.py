@@ -134,3 +134,17 @@ def test_filter_packs_the_information_form_of_a_many_block_sensor(monkeypatch, f
     data = camera_data(ekf, batch=3, steps=6)
     run_camera(ekf, data, update_form=form)
     assert seen and all(s == packs for s in seen)
+
+
+def test_bad_blocks_and_live_are_named():
+    ekf, mean, cov, z, mask = one_step()
+    blocks = torch.nonzero(measured_blocks(z, mask))
+    args = (mean, cov, ekf.sensors["camera"], ekf.measurement_noise["camera"].cholesky(), z)
+    with pytest.raises(ValueError, match=r"blocks must have shape \(\*, 2\)"):
+        update(*args, blocks=blocks[:, :1])
+    with pytest.raises(TypeError, match="blocks must be an int64 or int32 tensor, got torch.float"):
+        update(*args, blocks=blocks.double())
+    with pytest.raises(ValueError, match=rf"live must have shape \({len(blocks)}\) .*got \(3,\)"):
+        update(*args, blocks=blocks, live=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(TypeError, match="live must be a bool tensor, got torch.int64"):
+        update(*args, blocks=blocks, live=torch.ones(len(blocks), dtype=torch.long))

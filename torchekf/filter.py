@@ -272,6 +272,12 @@ def update(
     if blocks is not None:
         # Packed: one row per listed block (K = 1), its sample's state gathered.
         _check_shape("blocks", blocks, (None, 2), "N, 2 (sample, block)")
+        if blocks.dtype not in (torch.int64, torch.int32):
+            raise TypeError(f"blocks must be an int64 or int32 tensor, got {blocks.dtype}")
+        if live is not None:
+            _check_shape("live", live, (blocks.shape[0],), "N, one flag per row of blocks")
+            if live.dtype != torch.bool:
+                raise TypeError(f"live must be a bool tensor, got {live.dtype}")
         if blocks.shape[0] == 0:
             return _no_update(mean, cov, measurement, return_innovation_cov)
         sample, block = blocks.unbind(-1)
