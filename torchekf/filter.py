@@ -301,9 +301,7 @@ def update(
             present = torch.gather(present, 1, index)
             measurement = gather_blocks(measurement, index)
         pred, jac, valid = model.predict(mean, index)
-        use_covariance = form == "covariance" or (
-            form == "auto" and present.shape[1] * model.measurement_dim < d
-        )
+        use_covariance = _covariance_form_chosen(form, present.shape[1], model.measurement_dim, d)
     used = valid & present
     gated = torch.zeros_like(used)
     root_w = used.to(mean.dtype)
@@ -349,6 +347,12 @@ def update(
         innov, used, gated = outs[:3]
         innov_cov = outs[3] if innov_cov is not None else None
     return UpdateResult(new_mean, new_cov, log_lik, nis, count, innov, innov_cov, used, gated)
+
+
+def _covariance_form_chosen(form: str, num_kept: int, m: int, d: int) -> bool:
+    """Whether :func:`update` takes the covariance form: ``form`` "covariance", or "auto"
+    with fewer measured scalars K'·m than the tangent dimension d."""
+    return form == "covariance" or (form == "auto" and num_kept * m < d)
 
 
 def packed_blocks(
@@ -1139,12 +1143,12 @@ class ExtendedKalmanFilter(nn.Module):
             if self.compile_step and max(kept[name]) > 0:
                 # One fixed size: a compiled step is built once per distinct shape.
                 kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
-            information = [
-                update_form == "information"
-                or (update_form == "auto" and k * z.shape[3] >= self.tangent_dim)
+            pack = [
+                z.shape[2] > 1
+                and k > 0
+                and not _covariance_form_chosen(update_form, k, z.shape[3], self.tangent_dim)
                 for k in kept[name]
             ]
-            pack = [z.shape[2] > 1 and k > 0 and i for k, i in zip(kept[name], information)]
             packed[name] = packed_blocks(present, pack, self.compile_step)
         return kept, packed
 

@@ -144,17 +144,15 @@ def _plain_unroll(ekf) -> Iterator[None]:
     """Run ``ekf`` with its step uncompiled and its unroll not checkpointed: neither a
     compiled step nor a checkpointed chunk has a double backward, which the Hessian
     needs (and a chunk's recomputation would not see the substituted parameters)."""
-    saved = {k: getattr(ekf, k, None) for k in ("compile_step", "checkpoint_every")}
-    if saved["compile_step"]:
-        ekf.compile_step = False
-    if saved["checkpoint_every"] is not None:
-        ekf.checkpoint_every = None
+    plain = {"compile_step": False, "checkpoint_every": None}
+    saved = {k: getattr(ekf, k) for k in plain if hasattr(ekf, k)}
+    for key in saved:
+        setattr(ekf, key, plain[key])
     try:
         yield
     finally:
         for key, value in saved.items():
-            if value is not None and value is not False:
-                setattr(ekf, key, value)
+            setattr(ekf, key, value)
 
 
 class _Substituted:
