@@ -59,7 +59,7 @@ def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
 def test_step_is_one_graph_for_torch_compile(variant, form):
     """Dynamo traces the lean step whole: no graph break, so ``compile_step`` compiles
     every operation of a step into one graph (the information form's step packed, with
-    the fixed-size padding of ``compile_step``; the covariance form's padded)."""
+    ``compile_step``'s padding and dynamic row count; the covariance form's padded)."""
     ekf = VARIANTS[variant]()
     data = camera_data(ekf, 3, 2)
     present = measured_blocks(data["meas_camera"], data["mask_camera"])
@@ -88,13 +88,19 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
     assert explanation.graph_count == 1
 
 
-def test_compiled_step_equals_the_eager_step_in_values_and_gradients():
+@pytest.mark.parametrize("mode, statistic", [("reject", "predicted"), ("huber", "leave_one_out")])
+def test_compiled_step_equals_the_eager_step_in_values_and_gradients(mode, statistic):
     """``compile_step=True``: every output and the gradient of the log-likelihood with
     respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
-    their scale, with the fixed compaction size the compiled step uses."""
-    ekf = gated_camera_filter("reject", "predicted")
+    their scale (the compiled step writes its small-matrix algebra out, the eager one
+    calls LAPACK / BLAS), and the steps' different numbers of measured blocks share one
+    compiled graph (the packed rows' count is dynamic)."""
+    ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
+    rows = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))
+    assert len(set(rows.tolist())) >= 3  # the steps' N differ
     outputs, grads = [], []
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     for compiled in (False, True):
         ekf.compile_step = compiled
         ekf.zero_grad()
@@ -106,6 +112,7 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients():
         )
         grads.append([p.grad.clone() for p in ekf.parameters()])
     assert ekf._compiled is not None and not ekf._compile_failed  # it did compile
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 1
     for eager, compiled in zip(outputs[0] + grads[0], outputs[1] + grads[1]):
         if eager.dtype == torch.bool:
             assert torch.equal(eager, compiled)

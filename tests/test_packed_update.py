@@ -100,11 +100,12 @@ def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
     gen = torch.Generator().manual_seed(1)
     present = torch.rand(4, 6, 7, generator=gen) < 0.3
     present[:, 2] = False  # a step where nothing is measured
+    present[:, 3] = False
+    present[1, 3, 5] = True  # a step with one block: padded to two rows for compile
     pack = [bool(present[:, t].any()) for t in range(6)]
     pack[4] = False  # a step that stays padded
     free = packed_blocks(present, pack)
     fixed = packed_blocks(present, pack, fixed=True)
-    widths = [int(present[:, t].sum()) for t in range(6) if pack[t]]
     for t in range(6):
         if not pack[t]:
             assert free[t] == (None, None) and fixed[t] == (None, None)
@@ -113,9 +114,34 @@ def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
         blocks, live = free[t]
         assert live is None and torch.equal(blocks, expected)
         blocks, live = fixed[t]
-        assert blocks.shape == (max(widths), 2) and live.shape == (max(widths),)
+        rows = max(2, len(expected))
+        assert blocks.shape == (rows, 2) and live.shape == (rows,)
         assert torch.equal(blocks[live], expected) and not live[len(expected) :].any()
+        # N is marked dynamic: one compiled step for every step's N.
+        assert blocks._dynamo_dynamic_indices == {0} == live._dynamo_dynamic_indices
+    assert len(fixed[3][0]) == 2 and fixed[3][1].tolist() == [True, False]
     assert packed_blocks(present, [False] * 6) == [(None, None)] * 6
+
+
+@pytest.mark.parametrize("layout", ["no mask", "mask", "mask, strided z"])
+def test_measured_triples_are_the_measured_blocks_of_the_run(layout):
+    """The schedule's (t, b, k) triples, which test finiteness only at the masked blocks,
+    are exactly where :func:`measured_blocks` is true, in (t, b, k) order; a masked block
+    with a non-finite entry is not measured."""
+    gen = torch.Generator().manual_seed(2)
+    z = torch.randn(5, 7, 9, 3, generator=gen, dtype=torch.float64)
+    z[0, 1, 2, 0] = float("nan")
+    z[3, 6, 8, 2] = float("inf")
+    z[z[..., 0] > 1.2] = float("nan")  # unmeasured blocks, some of them masked
+    mask = None if layout == "no mask" else torch.rand(5, 7, 9, generator=gen) < 0.5
+    if mask is not None:
+        mask[0, 1, 2] = mask[3, 6, 8] = True
+    if layout == "mask, strided z":
+        z = z.transpose(0, 1).contiguous().transpose(0, 1)
+        assert not z.is_contiguous()
+    expected = torch.nonzero(measured_blocks(z, mask).transpose(0, 1))
+    assert torch.equal(core.measured_triples(z, mask), expected)
+    assert 0 < len(expected) < z[..., 0].numel()
 
 
 @pytest.mark.parametrize(

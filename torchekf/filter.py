@@ -45,16 +45,19 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
 
+from torchekf import small_linalg
 from torchekf.chi2 import chi2_quantile
 from torchekf.errors import FilterDivergenceError
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.noise import Covariance
+from torchekf.small_linalg import matmul as mm
 from torchekf.unroll import scan
 
 __all__ = [
@@ -72,6 +75,8 @@ __all__ = [
     "removed_logdet",
     "symmetrize",
     "trimmed_log_likelihood",
+    "temporarily",
+    "measured_triples",
     "GATE_MODES",
     "GATE_STATISTICS",
 ]
@@ -94,8 +99,7 @@ def cholesky_with_jitter(mat: Tensor, name: str, checked: bool = True) -> Tensor
     with an inf/NaN diagonal (an overflowed ``mat``) counts as a failure. With
     ``checked=False`` (the lean step) nothing is read back to the host: the factor of a
     failed matrix is NaN, without a retry."""
-    chol, info = torch.linalg.cholesky_ex(mat)
-    failed = _failed(chol, info)
+    chol, failed = small_linalg.cholesky_ex(mat)
     if not checked:
         return torch.where(failed[..., None, None], torch.nan, chol)
     if bool(failed.any()):
@@ -147,7 +151,7 @@ def predict(
     _check_shape("cov", cov, (mean.shape[0], d, d), "B, d, d")
     nxt, jac = motion.jacobian(mean, control, dt)
     nxt = motion.state_space.normalize(nxt)
-    return nxt, symmetrize(jac @ cov @ jac.mT + process_cov)
+    return nxt, symmetrize(mm(mm(jac, cov), jac.mT) + process_cov)
 
 
 @dataclass
@@ -247,7 +251,7 @@ def update(
             ``form``: the listed blocks must be measured (finite); a row's own validity
             (e.g. in front of the camera) still applies. The result is that of the
             padded update. None: padded.
-        live: with ``blocks``, bool ``(N,)``: false for padding rows (fixed shapes for
+        live: with ``blocks``, bool ``(N,)``: false for padding rows (at least 2 rows for
             ``torch.compile``), which change nothing; None: all live.
         checked: True: a Cholesky factorisation that fails even with jitter raises
             :class:`~torchekf.errors.FilterDivergenceError`; False (the lean step): it
@@ -308,9 +312,7 @@ def update(
     trimmed = None
     solve = _covariance_form if use_covariance else _information_form
     if gate_threshold is not None:
-        r = noise_chol @ noise_chol.mT
-        cov_rows = rows.of_samples(cov)
-        s_blocks = torch.einsum("bkmd,bde,bkne->bkmn", jac, cov_rows, jac) + r
+        s_blocks = _per_block_hph(jac, rows.of_samples(cov)) + mm(noise_chol, noise_chol.mT)
         distance = block_mahalanobis(s_blocks, pred, measurement, used, model)
         if gate_statistic == "leave_one_out":
             distance = _leave_one_out_distance(
@@ -336,8 +338,8 @@ def update(
 
     innov_cov = None
     if return_innovation_cov:
-        hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, rows.of_samples(cov), jac)
-        innov_cov = symmetrize(hph + noise_chol @ noise_chol.mT) * weight[..., None, None]
+        hph = _per_block_hph(jac, rows.of_samples(cov))
+        innov_cov = symmetrize(hph + mm(noise_chol, noise_chol.mT)) * weight[..., None, None]
     if index is not None:
         outs = [innov, used, gated] + ([] if innov_cov is None else [innov_cov])
         if blocks is None:
@@ -363,30 +365,71 @@ def packed_blocks(
     Args:
         present: the measured blocks ``(B, T, K)``.
         pack: per step, whether it runs packed.
-        fixed: pad every packed step to the same N (the most any step has) with live
-            false rows, for ``torch.compile``'s fixed shapes.
+        fixed: for ``torch.compile``: pad every packed step to at least 2 rows (live
+            false) and mark N dynamic, so that one compiled step serves every step.
 
     Returns:
         Per step t: ``(blocks (N_t, 2), live (N_t,) or None)``, the (sample, block) pairs
         measured at t in sample order (:func:`update`'s ``blocks``); ``(None, None)``
         where the step is not packed.
     """
-    steps = present.shape[1]
+    if not any(pack):
+        return [(None, None)] * present.shape[1]
+    return _packed_from_pairs(torch.nonzero(present.transpose(0, 1)), pack, fixed)
+
+
+def _packed_from_pairs(
+    pairs: Tensor, pack: list[bool], fixed: bool
+) -> list[tuple[Tensor | None, Tensor | None]]:
+    """:func:`packed_blocks` from the run's measured (t, b, k) triples ``(P, 3)``,
+    sorted by t (:func:`measured_triples`); one entry of ``pack`` per step."""
+    steps = len(pack)
     if not any(pack):
         return [(None, None)] * steps
-    pairs = torch.nonzero(present.transpose(0, 1))  # (t, b, k), sorted by t
     counts = torch.bincount(pairs[:, 0], minlength=steps)
     per_step = pairs[:, 1:].split(counts.tolist())
-    if not fixed:
-        return [(p, None) if on else (None, None) for p, on in zip(per_step, pack)]
-    width = max([len(p) for p, on in zip(per_step, pack) if on], default=0)
-    starts = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(len(pairs), device=pairs.device) - starts[pairs[:, 0]]
-    table = pairs.new_zeros(steps, width, 2)
-    table[pairs[:, 0], slot] = pairs[:, 1:]
-    live = torch.zeros(steps, width, dtype=torch.bool, device=pairs.device)
-    live[pairs[:, 0], slot] = True
-    return [(table[t], live[t]) if on else (None, None) for t, on in enumerate(pack)]
+    out: list[tuple[Tensor | None, Tensor | None]] = []
+    for rows, on in zip(per_step, pack):
+        if not on or not fixed:
+            out.append((rows if on else None, None))
+            continue
+        short = max(0, 2 - len(rows))
+        live = torch.ones(len(rows) + short, dtype=torch.bool, device=rows.device)
+        if short:
+            live[len(rows) :] = False
+            rows = torch.cat((rows, rows.new_zeros(short, 2)))
+        # N varies from step to step: one compiled step for every N ≥ 2 (torch.compile
+        # specialises sizes 0 and 1, hence the padding), not one per N.
+        torch._dynamo.mark_dynamic(rows, 0)
+        torch._dynamo.mark_dynamic(live, 0)
+        out.append((rows, live))
+    return out
+
+
+def measured_triples(measurement: Tensor, mask: Tensor | None) -> Tensor:
+    """The measured blocks of a whole run as (t, b, k) triples, sorted by t, then b,
+    then k: where :func:`measured_blocks` is true (one host read; for the schedule
+    before the time loop).
+
+    With a mask, only the masked blocks' entries are tested for finiteness: a run's
+    z ``(B, T, K, m)`` is mostly unmeasured blocks, and one pass over all of it costs
+    more than the rest of the schedule.
+
+    Args: measurement ``(B, T, K, m)``, mask ``(B, T, K)`` or None.
+    Returns: long ``(P, 3)``.
+    """
+    if mask is None:
+        return torch.nonzero(torch.isfinite(measurement).all(-1).transpose(0, 1))
+    triples = torch.nonzero(mask.transpose(0, 1))
+    t, b, k = triples.unbind(-1)
+    if measurement.is_contiguous():
+        # One flat row index: cheaper than indexing with three index tensors.
+        steps, blocks, m = measurement.shape[1:]
+        entries = measurement.view(-1, m).index_select(0, (b * steps + t) * blocks + k)
+    else:
+        entries = measurement[b, t, k]
+    finite = torch.isfinite(entries).all(-1)
+    return triples if bool(finite.all()) else triples[finite]
 
 
 def measured_blocks(measurement: Tensor, mask: Tensor | None) -> Tensor:
@@ -414,8 +457,8 @@ def block_mahalanobis(
     """
     z = torch.where(used[..., None], measurement, pred)
     y = model.measurement_space.local(pred, z)
-    chol, _ = torch.linalg.cholesky_ex(symmetrize(s_blocks))
-    white = torch.linalg.solve_triangular(chol, y[..., None], upper=False)[..., 0]
+    chol, _ = small_linalg.cholesky_ex(symmetrize(s_blocks))
+    white = small_linalg.solve_lower(chol, y[..., None])[..., 0]
     return torch.where(used, white.pow(2).sum(-1), 0.0)
 
 
@@ -430,9 +473,9 @@ def _leave_one_out_distance(
     z = torch.where(used[..., None], measurement, pred)
     y = model.measurement_space.local(pred, z) * weight[..., None]
     delta, post_cov, _, _ = solve(cov, jac, y, weight, noise_chol, checked, rows)
-    residual = y - torch.einsum("bkmd,bd->bkm", jac, rows.of_samples(delta))
-    hph = torch.einsum("bkmd,bde,bkne->bkmn", jac, rows.of_samples(post_cov), jac)
-    return leave_one_out_mahalanobis(residual, noise_chol @ noise_chol.mT - hph, used, predicted)
+    residual = y - mm(jac, rows.of_samples(delta)[:, None, :, None])[..., 0]
+    hph = _per_block_hph(jac, rows.of_samples(post_cov))
+    return leave_one_out_mahalanobis(residual, mm(noise_chol, noise_chol.mT) - hph, used, predicted)
 
 
 @torch.no_grad()
@@ -456,10 +499,10 @@ def leave_one_out_mahalanobis(
     Returns:
         ``(B, K)``, 0 where unused.
     """
-    chol, info = torch.linalg.cholesky_ex(symmetrize(residual_cov))
-    white = torch.linalg.solve_triangular(chol, residual[..., None], upper=False)[..., 0]
+    chol, failed = small_linalg.cholesky_ex(symmetrize(residual_cov))
+    white = small_linalg.solve_lower(chol, residual[..., None])[..., 0]
     loo = white.pow(2).sum(-1)
-    good = (info == 0) & torch.isfinite(loo)
+    good = ~failed & torch.isfinite(loo)
     return torch.where(used, torch.where(good, loo, predicted), 0.0)
 
 
@@ -513,7 +556,8 @@ def trimmed_log_likelihood(s_blocks: Tensor, rejected: Tensor, threshold: float)
     eye = torch.eye(m, dtype=s_blocks.dtype, device=s_blocks.device)
     # Identity where not rejected, so no unused block's values reach the gradient.
     safe = torch.where(rejected[..., None, None], symmetrize(s_blocks), eye)
-    logdet = 2.0 * torch.log(torch.linalg.cholesky_ex(safe)[0].diagonal(dim1=-2, dim2=-1)).sum(-1)
+    chol = small_linalg.cholesky_ex(safe)[0]
+    logdet = 2.0 * torch.log(chol.diagonal(dim1=-2, dim2=-1)).sum(-1)
     per_block = threshold + logdet + m * math.log(2.0 * math.pi)
     return -0.5 * torch.where(rejected, per_block, 0.0).sum(-1)
 
@@ -597,19 +641,22 @@ def _information_form(
     chol_p = cholesky_with_jitter(cov, "the predicted covariance P", checked)
     # L_R⁻¹ once (m × m); applying it to all blocks is then one GEMM, not N·K tiny solves.
     eye_m = torch.eye(m, dtype=cov.dtype, device=cov.device)
-    inv_chol_r = torch.linalg.solve_triangular(noise_chol, eye_m, upper=False)
-    white_y = torch.einsum("ij,nkj->nki", inv_chol_r, innov)
-    white_h = torch.einsum("ij,nkjd->nkid", inv_chol_r, jac) * weight[..., None, None]
+    inv_chol_r = small_linalg.solve_lower(noise_chol, eye_m)
+    # Right-multiplied, so that the (m × m) factor is one GEMM over all rows.
+    white_y = mm(innov, inv_chol_r.mT)
+    white_h = mm(jac.mT, inv_chol_r.mT).mT * weight[..., None, None]
     flat_h = white_h.reshape(white_h.shape[0], -1, d)
-    lam = rows.to_samples(flat_h.mT @ flat_h)
-    eta = rows.to_samples((flat_h.mT @ white_y.reshape(white_h.shape[0], -1, 1))[..., 0])
+    lam = rows.to_samples(mm(flat_h.mT, flat_h))
+    eta = rows.to_samples(mm(flat_h.mT, white_y.reshape(white_h.shape[0], -1, 1))[..., 0])
     eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
-    info = symmetrize(eye + chol_p.mT @ lam @ chol_p)
+    info = symmetrize(eye + mm(mm(chol_p.mT, lam), chol_p))
     chol_a = cholesky_with_jitter(info, "I + GᵀG", checked)
-    b = chol_p.mT @ eta[..., None]
-    c = torch.linalg.solve_triangular(chol_a, b, upper=False)
-    w_t = torch.linalg.solve_triangular(chol_a, chol_p.mT, upper=False)
-    delta = (chol_p @ torch.linalg.solve_triangular(chol_a.mT, c, upper=True))[..., 0]
+    # One solve for both: [W | c] = C⁻¹ [L_Pᵀ | L_Pᵀ η], then δ = L_P C⁻ᵀ c = Wᵀ c.
+    w_c = small_linalg.solve_lower(
+        chol_a, torch.cat((chol_p.mT, mm(chol_p.mT, eta[..., None])), -1)
+    )
+    w_t, c = w_c[..., :d], w_c[..., d:]
+    delta = mm(w_t.mT, c)[..., 0]
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
     k = weight.shape[-1]
     per_row = torch.stack(
@@ -618,7 +665,7 @@ def _information_form(
     yy, logdet_blocks = rows.to_samples(per_row).unbind(-1)
     nis = yy - c[..., 0].pow(2).sum(-1)
     logdet_a = 2.0 * torch.log(chol_a.diagonal(dim1=-2, dim2=-1)).sum(-1)
-    return delta, w_t.mT @ w_t, nis, logdet_a + logdet_blocks
+    return delta, mm(w_t.mT, w_t), nis, logdet_a + logdet_blocks
 
 
 def _covariance_form(
@@ -645,24 +692,28 @@ def _covariance_form(
     h = (jac * weight[..., None, None]).reshape(batch, k * m, d)
     y = innov.reshape(batch, k * m, 1)
     eye_k = torch.eye(k, dtype=cov.dtype, device=cov.device)
-    noise = torch.kron(eye_k, noise_chol @ noise_chol.mT)
-    ph = cov @ h.mT
+    noise = torch.kron(eye_k, mm(noise_chol, noise_chol.mT))
+    ph = mm(cov, h.mT)
     chol_s = cholesky_with_jitter(
-        symmetrize(h @ ph + noise), "the innovation covariance S", checked
+        symmetrize(mm(h, ph) + noise), "the innovation covariance S", checked
     )
-    white_y = torch.linalg.solve_triangular(chol_s, y, upper=False)
+    white_y = small_linalg.solve_lower(chol_s, y)
     # Kᵀ = S⁻¹ H P = L_S⁻ᵀ L_S⁻¹ (P Hᵀ)ᵀ, by two triangular solves (cholesky_solve
     # checks its input on the host at every call).
-    gain_t = torch.linalg.solve_triangular(
-        chol_s.mT, torch.linalg.solve_triangular(chol_s, ph.mT, upper=False), upper=True
-    )
-    delta = (gain_t.mT @ y)[..., 0]
-    a = torch.eye(d, dtype=cov.dtype, device=cov.device) - gain_t.mT @ h
-    new_cov = symmetrize(a @ cov @ a.mT + gain_t.mT @ noise @ gain_t)
+    gain_t = small_linalg.solve_upper(chol_s.mT, small_linalg.solve_lower(chol_s, ph.mT))
+    delta = mm(gain_t.mT, y)[..., 0]
+    a = torch.eye(d, dtype=cov.dtype, device=cov.device) - mm(gain_t.mT, h)
+    new_cov = symmetrize(mm(mm(a, cov), a.mT) + mm(mm(gain_t.mT, noise), gain_t))
     nis = white_y.pow(2).sum((-1, -2))
     logdet_s = 2.0 * torch.log(chol_s.diagonal(dim1=-2, dim2=-1)).sum(-1)
     logdet_r = 2.0 * torch.log(noise_chol.diagonal()).sum()
     return delta, new_cov, nis, logdet_s - removed_logdet(weight, m, logdet_r)
+
+
+def _per_block_hph(jac: Tensor, cov: Tensor) -> Tensor:
+    """H_i P H_iᵀ per block. Args: jac ``(N, K, m, d)``, cov ``(N, d, d)``.
+    Returns ``(N, K, m, m)``."""
+    return mm(mm(jac, cov[:, None]), jac.mT)
 
 
 def _scatter_blocks(blocks: Tensor, index: Tensor, num_blocks: int) -> Tensor:
@@ -743,6 +794,25 @@ def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
     if not ok:
         shown = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
         raise ValueError(f"{name} must have shape {shown} ({what}), got {tuple(t.shape)}")
+
+
+@contextmanager
+def temporarily(module: nn.Module, **settings: object) -> Iterator[None]:
+    """Within the block, the filter's options ``settings`` (e.g. ``compile_step=False``)
+    take the given values; those it has are restored afterwards, the others ignored
+    (an EKF-SLAM has no ``compile_step``).
+
+    ``with temporarily(ekf, compile_step=False):`` runs one-off filter runs (a
+    validation pass, a report) eagerly: compiling a step for a new batch size or new
+    options costs more than such a run."""
+    saved = {key: getattr(module, key) for key in settings if hasattr(module, key)}
+    for key in saved:
+        setattr(module, key, settings[key])
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            setattr(module, key, value)
 
 
 def check_dt(dt) -> float:
@@ -1119,8 +1189,8 @@ class ExtendedKalmanFilter(nn.Module):
         update_form: str = "auto",
     ) -> tuple[dict[str, list[int]], dict[str, list[tuple[Tensor | None, Tensor | None]]]]:
         """How each sensor's update runs at each step, decided from the masks once,
-        before the time loop (one host read per sensor for the sizes and one for the
-        packed blocks, instead of reads at every step).
+        before the time loop (a few host reads per sensor, :func:`measured_triples`,
+        instead of reads at every step).
 
         Args:
             measurements: sensor → z ``(B, T, K, m)``.
@@ -1138,8 +1208,12 @@ class ExtendedKalmanFilter(nn.Module):
         kept, packed = {}, {}
         for name in order:
             z = measurements[name]
-            present = measured_blocks(z, masks.get(name))
-            kept[name] = present.sum(-1).amax(0).tolist()
+            batch, steps = z.shape[:2]
+            triples = measured_triples(z, masks.get(name))
+            per_sample = torch.bincount(
+                triples[:, 0] * batch + triples[:, 1], minlength=steps * batch
+            )
+            kept[name] = per_sample.view(steps, batch).amax(1).tolist()
             if self.compile_step and max(kept[name]) > 0:
                 # One fixed size: a compiled step is built once per distinct shape.
                 kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
@@ -1149,7 +1223,7 @@ class ExtendedKalmanFilter(nn.Module):
                 and not _covariance_form_chosen(update_form, k, z.shape[3], self.tangent_dim)
                 for k in kept[name]
             ]
-            packed[name] = packed_blocks(present, pack, self.compile_step)
+            packed[name] = _packed_from_pairs(triples, pack, self.compile_step)
         return kept, packed
 
     def _unroll(
@@ -1183,7 +1257,9 @@ class ExtendedKalmanFilter(nn.Module):
         ) -> tuple[tuple[Tensor, ...], tuple]:
             q, u, *rest = inputs
             chol_rs, zs = tuple(rest[:num_sensors]), rest[num_sensors:]
-            out = step_fn(
+            # The first step runs eager: its belief does not require grad where the
+            # later ones do, which would be a second compiled graph for one step.
+            out = (step_fn if t > 0 else self._step)(
                 *carry,
                 u[:, t],
                 tuple(z[:, t] for z in zs),

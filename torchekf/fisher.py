@@ -30,13 +30,14 @@ not converged); it is flagged as well.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from torchekf.filter import temporarily
 from torchekf.report import parameter_values
 
 __all__ = ["StandardErrors", "innovation_nll", "nll_hessian", "standard_errors", "format_errors"]
@@ -139,20 +140,11 @@ def nll_hessian(
     return 0.5 * (hess + hess.T), names
 
 
-@contextmanager
-def _plain_unroll(ekf) -> Iterator[None]:
+def _plain_unroll(ekf) -> AbstractContextManager[None]:
     """Run ``ekf`` with its step uncompiled and its unroll not checkpointed: neither a
     compiled step nor a checkpointed chunk has a double backward, which the Hessian
     needs (and a chunk's recomputation would not see the substituted parameters)."""
-    plain = {"compile_step": False, "checkpoint_every": None}
-    saved = {k: getattr(ekf, k) for k in plain if hasattr(ekf, k)}
-    for key in saved:
-        setattr(ekf, key, plain[key])
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            setattr(ekf, key, value)
+    return temporarily(ekf, compile_step=False, checkpoint_every=None)
 
 
 class _Substituted:

@@ -50,6 +50,7 @@ from torchekf.lie import so3
 from torchekf.lie_spaces import ProductSpace, SE3Space, SO3Space, space_from_spec
 from torchekf.manifolds import Manifold, VectorSpace
 from torchekf.parameters import Calibration, labels_for, register_value, vector3
+from torchekf.small_linalg import matmul as mm
 
 __all__ = [
     "PLANAR_POSE",
@@ -381,8 +382,8 @@ class Mount(nn.Module):
         """
         rot = self.sensor_from_body()
         if self.from_extrinsic:
-            return points @ rot.mT + self.translation, rot
-        return (points - self.translation) @ rot.mT, rot
+            return mm(points, rot.mT) + self.translation, rot
+        return mm(points - self.translation, rot.mT), rot
 
     def to_body(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """q = Aᵀ(p_s − c) and ∂q/∂p_s = Aᵀ.

@@ -42,6 +42,7 @@ from torchekf.frames import Mount, PoseFrame, pose_frame
 from torchekf.manifolds import Manifold
 from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.parameters import Calibration
+from torchekf.small_linalg import matmul as mm
 
 __all__ = ["LandmarkSensor", "check_range_limits"]
 
@@ -246,8 +247,8 @@ class LandmarkSensor(ObservationModel, register=False):
         points = self._points(landmarks, index)
         p_s, dq, to_sensor = self.sensor_points(state, points)
         z, j_proj = self.project_jacobian(p_s)
-        chain = j_proj @ to_sensor
-        h_x = self.frame.embed(chain @ dq, state)
+        chain = mm(j_proj, to_sensor)
+        h_x = self.frame.embed(mm(chain, dq), state)
         h_m = None
         if landmark_jacobian:
             rot, _ = self.frame.pose(state)
