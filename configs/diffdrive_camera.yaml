@@ -23,6 +23,9 @@ model:
     max_iter: 20
     history_size: 20
   export_path: runs/diffdrive_camera/learned_params.yaml
+  # The training evaluations run the filter's compiled step (compiled once, ≈ 1 min cold;
+  # then ≈ 3.5× faster per evaluation); validation and the report run eager.
+  compile_training: true
   filter:
     motion: {class: DifferentialDrive, integration: exact}
     process_noise: {std: [0.06, 0.006666666666666667, 0.03], learnable: true}

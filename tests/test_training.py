@@ -16,7 +16,7 @@ from helpers import CONFIG_DIR, config_paths, quiet_fit, run_npz
 from torchekf.io import export_params, load_params, save_data
 from torchekf.report import parameter_values
 from torchekf.sim import simulate_from_spec
-from torchekf.spec import build_filter
+from torchekf.spec import ConfigError, build_filter
 
 CONFIGS = config_paths()
 LINEAR_CV = CONFIG_DIR / "linear_cv.yaml"
@@ -121,6 +121,22 @@ def test_camera_learning_recovers_intrinsics_and_noise_on_a_reduced_run(tmp_path
         assert abs(learned[key] / true[key] - 1) < 0.10, key  # fewer data: looser than 5 %
     rmse, ref = s["held_out"]["position_rmse"], s["held_out_true_params"]["position_rmse"]
     assert rmse < 1.02 * ref
+    # The config's compile_training: the training evaluations ran the compiled step, and
+    # the filter (validation, report, export) is left eager.
+    assert cli.model.compile_training and cli.model.ekf._compiled is not None
+    assert not cli.model.ekf._compile_failed and not cli.model.ekf.compile_step
+
+
+def test_compile_training_is_for_the_known_map_filter(tmp_path):
+    with pytest.raises(ConfigError, match="compile_training is for the known-map filter"):
+        quiet_fit(
+            CONFIG_DIR / "diffdrive_camera_slam.yaml",
+            tmp_path,
+            "--model.compile_training",
+            "true",
+            "--trainer.fast_dev_run",
+            "true",
+        )
 
 
 def constant_velocity_nll(log_q, log_r, data):

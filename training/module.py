@@ -13,7 +13,7 @@ from torchekf.checks import check_filter_inputs
 from torchekf.consistency import check_consistency, format_consistency
 from torchekf.exports import FORMATS as EXPORT_FORMATS
 from torchekf.exports import export_files, export_params_staged
-from torchekf.filter import ExtendedKalmanFilter, FilterResult
+from torchekf.filter import ExtendedKalmanFilter, FilterResult, temporarily
 from torchekf.fisher import format_errors
 from torchekf.fisher import standard_errors as fisher_standard_errors
 from torchekf.io import run_on_data
@@ -104,6 +104,13 @@ class EKFLearner(L.LightningModule):
             (None: all at once, the fastest; a chunk bounds the memory, e.g. for SLAM).
         consistency_level: level of the held-out χ² consistency check run before and
             after learning (:mod:`torchekf.consistency`).
+        compile_training: run the training evaluations with the filter's compiled step
+            (``torch.compile``, the filter's ``compile_step``): compiled once, on the first
+            evaluation (about a minute on 2 cores with torch's compile cache cold,
+            seconds with it warm), then each evaluation is several times faster. The
+            validation passes and the end-of-fit report stay eager (one-off runs that a
+            compilation would not pay for), and the exported filter is not changed. The
+            known-map filter only.
     """
 
     def __init__(
@@ -120,6 +127,7 @@ class EKFLearner(L.LightningModule):
         standard_errors_chunk: int | None = None,
         gate_from_epoch: int | str = 0,
         consistency_level: float = 0.95,
+        compile_training: bool = False,
     ) -> None:
         super().__init__()
         if num_threads is not None and num_threads < 1:
@@ -161,6 +169,12 @@ class EKFLearner(L.LightningModule):
         if not any(p.requires_grad for p in self.ekf.parameters()):
             raise ConfigError("the filter has no learnable parameter (all 'learnable: false')")
         self.initial_values = parameter_values(self.ekf, learnable_only=True)
+        if compile_training and isinstance(self.ekf, EKFSLAM):
+            raise ConfigError(
+                "model.compile_training is for the known-map filter; EKF-SLAM's step runs "
+                "uncompiled"
+            )
+        self.compile_training = bool(compile_training)
         self.num_threads = num_threads
         self.export_formats = list(export_formats or [])
         self.plots = bool(plots)
@@ -229,7 +243,10 @@ class EKFLearner(L.LightningModule):
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         self.dt = float(batch["dt"].reshape(-1)[0])
-        loss = filter_loss(self.ekf, self(batch), batch, self.loss_name)
+        compiled = {"compile_step": True} if self.compile_training else {}
+        with temporarily(self.ekf, **compiled):
+            result = self(batch)
+        loss = filter_loss(self.ekf, result, batch, self.loss_name)
         if self.trainer.world_size > 1:
             loss = self._loss_of_all_ranks(loss, batch["controls"].shape[0])
         self.log(
@@ -268,7 +285,10 @@ class EKFLearner(L.LightningModule):
         return scaled + (total[0] / sequences - scaled).detach()
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        result = self(batch)
+        # Eager: a compiled step pays off over the fit's many training evaluations, not
+        # for one pass an epoch at another batch size without gradients (a new compile).
+        with temporarily(self.ekf, compile_step=False):
+            result = self(batch)
         size = batch["controls"].shape[0]
         self.log(
             "val_nll",
@@ -400,6 +420,13 @@ class EKFLearner(L.LightningModule):
         log_dir = Path(self.trainer.log_dir or self.trainer.default_root_dir)
         if self.trainer.global_rank != 0:
             return
+        # The report's filter runs are one-off: eager, as the validation's.
+        with temporarily(self.ekf, compile_step=False):
+            self._report(log_dir)
+
+    def _report(self, log_dir: Path) -> None:
+        """The end-of-fit report (table, held-out metrics, consistency, standard
+        errors, plots) and the exports, written under ``log_dir``."""
         if self.ekf.gates and self.gate_from_epoch == "converged" and self._gates_from is None:
             self.print(
                 "gate_from_epoch: converged, but the gate-free fit did not converge within "
