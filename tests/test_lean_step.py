@@ -133,3 +133,20 @@ def test_hessian_of_a_compiled_filter_runs_it_eager():
     again, _ = nll_hessian(ekf, data)
     assert ekf.compile_step and ekf._compiled is None
     assert torch.equal(eager, again) and len(names) == eager.shape[0]
+
+
+def test_one_sequence_compiles_and_equals_the_eager_run():
+    """B = 1 (one long log, ``torchekf filter``'s common case) compiles without falling
+    back to eager (a packed step's rows all belong to sample 0: summed, not scattered)
+    and gives the eager values to 1e-12."""
+    ekf = camera_filter()
+    data = {k: v[:1] if v.dim() else v for k, v in camera_data(ekf, 2, 8, seed=5).items()}
+    results = []
+    for compiled in (False, True):
+        ekf.compile_step = compiled
+        with torch.no_grad():
+            results.append(run_camera(ekf, data, return_innovations=False))
+    assert ekf._compiled is not None and not ekf._compile_failed
+    for name in ("mean", "cov", "log_likelihood", "nis"):
+        eager, compiled = getattr(results[0], name), getattr(results[1], name)
+        assert float((eager - compiled).abs().max()) <= 1e-12 * max(1.0, float(eager.abs().max()))

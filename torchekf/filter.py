@@ -611,6 +611,10 @@ class BlockRows:
         """Per-row values ``(N, …)`` summed per sample, ``(B, …)``."""
         if self.sample is None:
             return x
+        if self.num_samples == 1:
+            # Every row is sample 0's. (Also: inductor fails to generate the atomic
+            # scatter of index_add into a one-element output with a dynamic row count.)
+            return x.sum(0, keepdim=True)
         return x.new_zeros((self.num_samples,) + x.shape[1:]).index_add(0, self.sample, x)
 
 
