@@ -81,7 +81,7 @@ TOLERANCE = 1e-8
 # Rows with the filter's compile_step (torch.compile of the step); the compilation is in
 # the warm-up run, reported beside the best time.
 COMPILED = ", compiled"
-COMPILED_BATCHES = (1, 64, 1024, 4096)
+COMPILED_BATCHES = (1, 64, 1024, 4096, 16384)
 CHECK_STEPS = 200
 # Rows with B·T or T at or above these run once after the warm-up, smaller ones best of 3.
 SINGLE_RUN_SIZE = 1024 * 100
@@ -434,7 +434,7 @@ def plan(quick: bool) -> list[tuple[str, int, int]]:
     rows += [("forward" + COMPILED, b, STEPS) for b in compiled]
     if not quick:
         rows += [("forward" + COMPILED, 1, LONG_STEPS[0])]
-        rows += [("forward+backward" + COMPILED, b, STEPS) for b in COMPILED_BATCHES[-2:]]
+        rows += [("forward+backward" + COMPILED, b, STEPS) for b in (1024, 4096)]
     return rows
 
 
