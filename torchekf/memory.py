@@ -10,8 +10,9 @@ large blocks on ``mmap``, so the resident memory follows the tensors that are al
 
 The price is speed: every large block is then mapped afresh and its pages faulted in.
 Measured on 2 cores (camera scenarios, float64, forward+backward, checkpointed every 20
-steps): the EKF at B = 4096, T = 200 takes 6.9 s with it and 7.1 s without (peak 1.40
-and 1.47 GiB; run to run, these times vary by about 10 %); with the earlier
+steps): the EKF at B = 4096, T = 200 takes 7.6 s with it and 7.2 s without (peak 1.13
+and 1.15 GiB; the previous run: 6.9 s and 7.1 s; these times vary by 10 % or more run to
+run); with the earlier
 checkpointed unroll, which recorded the forward pass, EKF-SLAM with 60 landmarks at
 B = 64 kept 4.0 GB without it against 1.0 GB with it.
 Use it where memory, not time, is the limit — the training entry point does so when the
