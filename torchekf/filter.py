@@ -107,8 +107,7 @@ def cholesky_with_jitter(mat: Tensor, name: str, checked: bool = True) -> Tensor
         d = mat.shape[-1]
         scale = mat.diagonal(dim1=-2, dim2=-1).abs().sum(-1).clamp_min(1e-30) / d
         eye = torch.eye(d, dtype=mat.dtype, device=mat.device)
-        chol, info = torch.linalg.cholesky_ex(mat + eps * scale[..., None, None] * eye)
-        failed = _failed(chol, info)
+        chol, failed = small_linalg.cholesky_ex(mat + eps * scale[..., None, None] * eye)
         if bool(failed.any()):
             bad = failed.reshape(failed.shape[0], -1).any(-1) if failed.dim() else failed[None]
             raise FilterDivergenceError(
@@ -118,11 +117,6 @@ def cholesky_with_jitter(mat: Tensor, name: str, checked: bool = True) -> Tensor
                 not bool(torch.isfinite(mat[bad] if failed.dim() else mat).all()),
             )
     return chol
-
-
-def _failed(chol: Tensor, info: Tensor) -> Tensor:
-    """Per matrix ``(*B,)``: the factorisation failed or produced a non-finite factor."""
-    return (info != 0) | ~torch.isfinite(chol.diagonal(dim1=-2, dim2=-1)).all(-1)
 
 
 def predict(
@@ -408,8 +402,8 @@ def _packed_from_pairs(
 
 def measured_triples(measurement: Tensor, mask: Tensor | None) -> Tensor:
     """The measured blocks of a whole run as (t, b, k) triples, sorted by t, then b,
-    then k: where :func:`measured_blocks` is true (one host read; for the schedule
-    before the time loop).
+    then k: where :func:`measured_blocks` is true (host reads for the ``nonzero`` and the
+    finiteness test; for the schedule before the time loop).
 
     With a mask, only the masked blocks' entries are tested for finiteness: a run's
     z ``(B, T, K, m)`` is mostly unmeasured blocks, and one pass over all of it costs
