@@ -26,6 +26,7 @@ model:
   # The training evaluations run the filter's compiled step (compiled once, ≈ 1 min cold;
   # then ≈ 3.5× faster per evaluation); validation and the report run eager.
   compile_training: true
+  standard_errors_rows_per_pass: 5  # the report's Hessian, 5 rows per pass: 10 s in 1.1 GB (1 row: 19 s in 0.7 GB)
   filter:
     motion: {class: DifferentialDrive, integration: exact}
     process_noise: {std: [0.06, 0.006666666666666667, 0.03], learnable: true}

@@ -86,6 +86,31 @@ def test_hessian_matches_finite_differences_of_the_gradient():
     torch.testing.assert_close(hess, 0.5 * (fd + fd.T), rtol=1e-5, atol=1e-4 * fd.abs().max())
 
 
+@pytest.mark.parametrize("rows_per_pass", [3, 10, 64])
+def test_rows_per_pass_gives_the_same_hessian(rows_per_pass):
+    # Batched one-hot back-propagations (k rows per pass, the last pass shorter when k
+    # does not divide the rows) against one row per pass; with `active`, the block of
+    # active rows and columns is unchanged and the inactive block stays 0.
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=2, steps=6)
+    one, _ = nll_hessian(ekf, data)
+    many, _ = nll_hessian(ekf, data, rows_per_pass=rows_per_pass)
+    torch.testing.assert_close(many, one, rtol=1e-12, atol=1e-12 * one.abs().max())
+    active = torch.tensor([i % 3 != 1 for i in range(10)])
+    part, _ = nll_hessian(ekf, data, active=active, rows_per_pass=rows_per_pass)
+    both, neither = active[:, None] & active[None, :], ~active[:, None] & ~active[None, :]
+    torch.testing.assert_close(part[both], one[both], rtol=1e-12, atol=1e-12 * one.abs().max())
+    assert (part[neither] == 0).all()
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True])
+def test_rows_per_pass_must_be_a_positive_integer(bad):
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=1, steps=2)
+    with pytest.raises(ValueError, match="rows_per_pass must be an integer ≥ 1"):
+        nll_hessian(ekf, data, rows_per_pass=bad)
+
+
 def test_a_sensor_that_never_measures_is_flagged():
     ekf, data, mle, n = static_problem(dead_sensor=True)
     se = standard_errors(ekf, data)

@@ -350,3 +350,15 @@ def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
     last, before = history[-1], history[-2]
     assert last == pytest.approx(before, rel=1e-5, abs=1e-9)  # the epoch that moved nothing
     assert history[-3] != before  # ... was the first one: the one before it moved
+
+
+def test_standard_errors_rows_per_pass_must_be_a_positive_integer(tmp_path):
+    with pytest.raises(ConfigError, match="standard_errors_rows_per_pass must be an integer"):
+        quiet_fit(
+            CONFIG_DIR / "diffdrive_camera.yaml",
+            tmp_path,
+            "--model.standard_errors_rows_per_pass",
+            "0",
+            "--trainer.fast_dev_run",
+            "true",
+        )

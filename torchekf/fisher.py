@@ -97,6 +97,7 @@ def nll_hessian(
     chunk: int | None = None,
     loss: Callable[..., Tensor] = innovation_nll,
     active: Tensor | None = None,
+    rows_per_pass: int = 1,
 ) -> tuple[Tensor, list[str]]:
     """H = ∇²L(θ) at the filter's current parameters, θ = its learnable parameters flat.
 
@@ -110,10 +111,17 @@ def nll_hessian(
         loss: ``loss(ekf, data, index) -> scalar`` (default :func:`innovation_nll`).
         active: bool ``(P,)``: the entries of θ whose rows (and columns) are wanted;
             the others are left 0 and cost nothing (default: all).
+        rows_per_pass: rows of H per second back-propagation. Row i is
+            ∂(∂L/∂θ_i)/∂θ = (∂g/∂θ)ᵀ e_i for the one-hot e_i; k rows at once
+            back-propagate k one-hot vectors through the same graph
+            (``is_grads_batched``): fewer passes over the graph's many small
+            operations, each k times larger, so time falls and memory grows with k.
 
     Returns:
         ``(H (P, P), names)`` with one name per entry of θ (``param[i]``).
     """
+    if isinstance(rows_per_pass, bool) or not isinstance(rows_per_pass, int) or rows_per_pass < 1:
+        raise ValueError(f"rows_per_pass must be an integer ≥ 1, got {rows_per_pass!r}")
     params = _learnable(ekf)
     shapes = [p.shape for _, p in params]
     sizes = [p.numel() for _, p in params]
@@ -129,14 +137,22 @@ def nll_hessian(
             override = {n: part.reshape(s) for (n, _), part, s in zip(params, parts, shapes)}
             value = loss(_Substituted(ekf, override), data, slice(start, start + step))
             (grad,) = torch.autograd.grad(value, flat, create_graph=True)
-            for i in range(flat.numel()):
-                if active is not None and not active[i]:
-                    continue
-                if not grad[i].requires_grad:
-                    continue  # L is linear in θ_i here: that row of H is 0
-                (row,) = torch.autograd.grad(grad[i], flat, retain_graph=True, allow_unused=True)
-                if row is not None:
-                    hess[i] += row.detach()
+            if not grad.requires_grad:
+                continue  # L is linear in θ: H is 0
+            wanted = torch.arange(flat.numel()) if active is None else active.nonzero()[:, 0]
+            for rows in torch.split(wanted.to(flat.device), rows_per_pass):
+                onehot = torch.zeros(len(rows), flat.numel(), dtype=grad.dtype, device=grad.device)
+                onehot[torch.arange(len(rows)), rows] = 1.0
+                (block,) = torch.autograd.grad(
+                    grad,
+                    flat,
+                    grad_outputs=onehot if len(rows) > 1 else onehot[0],
+                    retain_graph=True,
+                    allow_unused=True,
+                    is_grads_batched=len(rows) > 1,
+                )
+                if block is not None:
+                    hess[rows] += block.detach().reshape(len(rows), -1)
     return 0.5 * (hess + hess.T), names
 
 
@@ -184,6 +200,7 @@ def standard_errors(
     data: Mapping[str, Tensor],
     chunk: int | None = None,
     rtol: float = 1e-9,
+    rows_per_pass: int = 1,
 ) -> StandardErrors:
     """Standard errors of every reported value, with identifiability flags.
 
@@ -192,6 +209,8 @@ def standard_errors(
         data: the data it was fitted to (a data dict).
         chunk: sequences per Hessian chunk (see :func:`nll_hessian`).
         rtol: eigenvalues ≤ rtol · λ_max count as not determined.
+        rows_per_pass: Hessian rows per second back-propagation (see
+            :func:`nll_hessian`).
 
     Returns:
         :class:`StandardErrors`.
@@ -200,7 +219,7 @@ def standard_errors(
     # Raw entries no reported value moves with (σ held by `fixed`) carry no information
     # to report and would only add zero rows to H: they are left out.
     active = jac.abs().sum(0) > 0
-    hess, raw_names = nll_hessian(ekf, data, chunk, active=active)
+    hess, raw_names = nll_hessian(ekf, data, chunk, active=active, rows_per_pass=rows_per_pass)
     hess = hess.double().cpu()[active][:, active]
     jac = jac[:, active]
     raw_names = [n for n, a in zip(raw_names, active.tolist()) if a]

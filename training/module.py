@@ -102,6 +102,10 @@ class EKFLearner(L.LightningModule):
             changed objective.
         standard_errors_chunk: sequences per double back-propagation of that Hessian
             (None: all at once, the fastest; a chunk bounds the memory, e.g. for SLAM).
+        standard_errors_rows_per_pass: rows of that Hessian per second
+            back-propagation (:func:`torchekf.fisher.nll_hessian`); default 1, the least
+            memory. On the default camera scenario (10 parameters, 256 sequences) 5 rows
+            take 10 s in 1.1 GB against 19 s in 0.7 GB for 1.
         consistency_level: level of the held-out χ² consistency check run before and
             after learning (:mod:`torchekf.consistency`).
         compile_training: run the training evaluations with the filter's compiled step
@@ -125,6 +129,7 @@ class EKFLearner(L.LightningModule):
         plots: bool = True,
         standard_errors: bool = True,
         standard_errors_chunk: int | None = None,
+        standard_errors_rows_per_pass: int = 1,
         gate_from_epoch: int | str = 0,
         consistency_level: float = 0.95,
         compile_training: bool = False,
@@ -184,6 +189,16 @@ class EKFLearner(L.LightningModule):
                 f"standard_errors_chunk must be >= 1 or null, got {standard_errors_chunk}"
             )
         self.standard_errors_chunk = standard_errors_chunk
+        if (
+            isinstance(standard_errors_rows_per_pass, bool)
+            or not isinstance(standard_errors_rows_per_pass, int)
+            or standard_errors_rows_per_pass < 1
+        ):
+            raise ConfigError(
+                "standard_errors_rows_per_pass must be an integer >= 1, got "
+                f"{standard_errors_rows_per_pass!r}"
+            )
+        self.standard_errors_rows_per_pass = standard_errors_rows_per_pass
         if gate_from_epoch == "converged":
             if name != "lbfgs":
                 raise ConfigError(
@@ -465,7 +480,10 @@ class EKFLearner(L.LightningModule):
         train = getattr(dm, "train_data", None)
         if self.standard_errors and train is not None:
             errors = fisher_standard_errors(
-                self.ekf, _on(train, self.device), chunk=self.standard_errors_chunk
+                self.ekf,
+                _on(train, self.device),
+                chunk=self.standard_errors_chunk,
+                rows_per_pass=self.standard_errors_rows_per_pass,
             )
             self.summary["standard_errors"] = errors.errors
             self.summary["identifiable"] = errors.identifiable
