@@ -7,6 +7,7 @@ import torch._dynamo
 from helpers import camera_data, camera_filter, run_camera
 from torch.profiler import ProfilerActivity, profile
 
+import torchekf.filter as filter_module
 from torchekf.filter import ExtendedKalmanFilter, measured_blocks, packed_blocks
 from torchekf.fisher import nll_hessian
 
@@ -88,13 +89,24 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
     assert explanation.graph_count == 1
 
 
-@pytest.mark.parametrize("mode, statistic", [("reject", "predicted"), ("huber", "leave_one_out")])
-def test_compiled_step_equals_the_eager_step_in_values_and_gradients(mode, statistic):
+@pytest.mark.parametrize(
+    "mode, statistic, regime",
+    [
+        ("reject", "predicted", "few"),
+        ("huber", "leave_one_out", "few"),
+        ("reject", "predicted", "many"),
+    ],
+)
+def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
+    mode, statistic, regime, monkeypatch
+):
     """``compile_step=True``: every output and the gradient of the log-likelihood with
     respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
     their scale (the compiled step writes its small-matrix algebra out, the eager one
     calls LAPACK / BLAS), and the steps' different numbers of measured blocks share one
-    compiled graph (the packed rows' count is dynamic)."""
+    compiled graph (the packed rows' count is dynamic). Both batch regimes' inductor
+    options (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many"."""
+    monkeypatch.setattr(filter_module, "FEW_SEQUENCES", 16 if regime == "few" else 0)
     ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
     rows = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))
@@ -145,8 +157,14 @@ def test_one_sequence_compiles_and_equals_the_eager_run():
     for compiled in (False, True):
         ekf.compile_step = compiled
         with torch.no_grad():
-            results.append(run_camera(ekf, data, return_innovations=False))
+            results.append(run_camera(ekf, data))
     assert ekf._compiled is not None and not ekf._compile_failed
-    for name in ("mean", "cov", "log_likelihood", "nis"):
-        eager, compiled = getattr(results[0], name), getattr(results[1], name)
+    assert results[0].masks["camera"].any() and not results[0].masks["camera"].all()
+    pairs = [
+        (getattr(r, name) for r in results) for name in ("mean", "cov", "log_likelihood", "nis")
+    ]
+    pairs += [(r.innovations["camera"] for r in results)]
+    pairs += [(r.innovation_covs["camera"] for r in results)]
+    for eager, compiled in pairs:
         assert float((eager - compiled).abs().max()) <= 1e-12 * max(1.0, float(eager.abs().max()))
+    assert torch.equal(results[0].masks["camera"], results[1].masks["camera"])

@@ -70,17 +70,25 @@ def run(ekf, mean, cov, z, mask, gate, blocks=None, live=None):
 
 @pytest.mark.parametrize("gate", GATES)
 @pytest.mark.parametrize("padding", [False, True])
-def test_packed_update_is_the_padded_update(gate, padding):
+@pytest.mark.parametrize("samples", ["five", "one"])
+def test_packed_update_is_the_padded_update(gate, padding, samples):
+    # "one": sample 4 alone, where the packed rows go back to their blocks by a masked
+    # sum instead of an index_put.
     ekf, mean, cov, z, mask = one_step()
+    if samples == "one":
+        mean, cov, z, mask = mean[4:5], cov[4:5], z[4:5], mask[4:5]
     present = measured_blocks(z, mask)
     blocks = torch.nonzero(present)
     live = None
     if padding:
         # Rows that point at real blocks (one of them measured) but are not live.
-        extra = torch.tensor([[0, 0], [2, 5], [0, 0]])
+        extra = torch.tensor([[0, 0], [2, 5], [0, 0]] if samples == "five" else [[0, 0], [0, 5]])
         blocks = torch.cat((blocks, extra))
         live = torch.cat(
-            (torch.ones(len(blocks) - 3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool))
+            (
+                torch.ones(len(blocks) - len(extra), dtype=torch.bool),
+                torch.zeros(len(extra), dtype=torch.bool),
+            )
         )
     padded, padded_grads = run(ekf, mean, cov, z, mask, GATES[gate])
     packed, packed_grads = run(ekf, mean, cov, z, mask, GATES[gate], blocks, live)
@@ -90,7 +98,8 @@ def test_packed_update_is_the_padded_update(gate, padding):
     assert torch.equal(packed.used, padded.used) and torch.equal(packed.gated, padded.gated)
     if gate != "no gate":
         assert padded.gated.any()  # the gate acted
-    assert measured_blocks(z, mask).sum(-1).tolist() == [5, 6, 1, 0, 6]
+    counts = [5, 6, 1, 0, 6] if samples == "five" else [6]
+    assert measured_blocks(z, mask).sum(-1).tolist() == counts
     for a, b in zip(padded_grads, packed_grads):
         assert a.abs().max() > 0
         torch.testing.assert_close(b, a, rtol=1e-11, atol=1e-11)

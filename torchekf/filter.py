@@ -84,6 +84,21 @@ __all__ = [
 GATE_MODES = ("reject", "huber")
 GATE_STATISTICS = ("predicted", "leave_one_out")
 
+# The compiled step's inductor options, by batch regime (each batch size is its own
+# compilation anyway: ``dynamic=False``). With few sequences a step costs mostly the
+# generated Python wrapper's per-call work, one allocation per intermediate buffer and a
+# size check per input: pointwise concatenation fuses the stacks that the entry-by-entry
+# small-matrix code builds into the kernels (at B = 1 on the default camera scenario:
+# 39 buffers instead of ≈ 150, 87 µs per step instead of 149). With many sequences the
+# same fusion recomputes those entries in every consumer of a stack (B = 4096: 0.72 M
+# against 1.10 M trajectory-steps/s), so it is left to inductor's heuristics. The size
+# checks repeat what torch.compile's guards already checked.
+FEW_SEQUENCES = 16
+COMPILE_OPTIONS: dict[str, dict[str, object]] = {
+    "few": {"force_pointwise_cat": True, "size_asserts": False},
+    "many": {"size_asserts": False},
+}
+
 
 def symmetrize(mat: Tensor) -> Tensor:
     """(A + Aᵀ)/2 over the last two dimensions. Args: mat ``(*B, d, d)``."""
@@ -728,6 +743,16 @@ def _unpack_blocks(
     """The packed update's rows ``(N, 1, *E)`` back into zeros ``(B, K, *E)`` at their
     (sample, block) pairs ``(N, 2)``. ``padded``: padding rows point at a real block, so
     their zeros are added rather than written over it."""
+    if num_samples == 1:
+        # out[0, k] = Σ_n [block_n = k] row_n as a masked sum over the N rows: a
+        # pointwise reduction that a compiled step fuses into its kernels, where an
+        # index_put is a separate call between two of them (B = 1 is bound by such calls).
+        hit = blocks[:, 1, None] == torch.arange(num_blocks, device=blocks.device)
+        hit = hit.reshape(hit.shape + (1,) * (rows.dim() - 2))
+        picked = torch.where(hit, rows, torch.zeros((), dtype=rows.dtype, device=rows.device))
+        return (
+            picked.any(0, keepdim=True) if rows.dtype == torch.bool else picked.sum(0, keepdim=True)
+        )
     out = rows.new_zeros((num_samples, num_blocks) + rows.shape[2:])
     return out.index_put(tuple(blocks.unbind(-1)), rows[:, 0], accumulate=padded)
 
@@ -1070,13 +1095,18 @@ class ExtendedKalmanFilter(nn.Module):
                 message=r"`torch\._prims_common\.check` is deprecated",
                 category=FutureWarning,
             )
-            self._compiled = torch.compile(self._step, dynamic=False)
+            self._compiled = {
+                regime: torch.compile(self._step, dynamic=False, options=options)
+                for regime, options in COMPILE_OPTIONS.items()
+            }
 
         def run(*args: object) -> tuple[Tensor, ...]:
             if self._compile_failed:
                 return self._step(*args)
+            mean = args[0]
+            regime = "few" if mean.shape[0] <= FEW_SEQUENCES else "many"
             try:
-                return self._compiled(*args)
+                return self._compiled[regime](*args)
             except torch._dynamo.exc.TorchDynamoException as err:
                 reason = str(err).strip().splitlines()[0] if str(err).strip() else ""
                 warnings.warn(
