@@ -9,6 +9,7 @@ import yaml
 from helpers import CONFIG_DIR, camera_data, camera_filter
 from helpers import run_camera as run
 
+from torchekf.checks import ParamsFileError
 from torchekf.io import export_params, load_data, load_params, save_data
 from torchekf.spec import ConfigError, build_filter, filter_spec
 
@@ -149,3 +150,23 @@ def test_user_models_by_dotted_path_and_spec_round_trip():
     for (ka, va), (kb, vb) in zip(ekf.state_dict().items(), again.state_dict().items()):
         assert ka == kb
         torch.testing.assert_close(va, vb, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_a_float32_export_loads_into_either_dtype(tmp_path, dtype):
+    """A float32 filter's YAML holds values computed in float32 (σ² from log σ): read
+    back in float32 or float64 the safetensors state agrees with it to float32 round-off
+    (not float64's), and the loaded filter holds the exported state exactly; an edit of
+    1e-4 relative to a value is still refused."""
+    spec = yaml.safe_load(open(CONFIG))["model"]["filter"]
+    ekf = build_filter(spec, dtype=torch.float32)
+    with torch.no_grad():  # values whose float32 and float64 squares differ
+        ekf.process_noise.log_std.add_(torch.tensor([0.1234567, -0.7654321, 0.3141593]))
+    yaml_path, _ = export_params(ekf, tmp_path / "p.yaml", dt=0.1)
+    loaded, _ = load_params(yaml_path, dtype=dtype)
+    assert torch.equal(loaded.process_noise.log_std, ekf.process_noise.log_std.to(dtype))
+    saved = yaml.safe_load(yaml_path.read_text())
+    saved["process_noise"]["std"][0] *= 1 + 1e-4
+    yaml_path.write_text(yaml.safe_dump(saved))
+    with pytest.raises(ParamsFileError, match="disagrees with p.yaml at process_noise"):
+        load_params(yaml_path, dtype=dtype)

@@ -237,14 +237,21 @@ def _flat_numbers(value: Any, prefix: str) -> Iterator[tuple[str, Any]]:
 
 
 def check_tensors_agree(
-    from_yaml: Mapping[str, Any], from_tensors: Mapping[str, Any], yaml_path: Path, st_path: Path
+    from_yaml: Mapping[str, Any],
+    from_tensors: Mapping[str, Any],
+    yaml_path: Path,
+    st_path: Path,
+    rtol: float = 1e-9,
 ) -> None:
     """Two plain-data specs of one filter (from the YAML and after loading the
-    safetensors state) agree: same keys, numbers equal to ``1e-9`` relative.
+    safetensors state) agree: same keys, numbers equal to ``rtol`` relative.
 
-    The YAML and the safetensors of one export hold the same values up to float64
-    round-off of their parameterisations (e.g. log σ); anything larger means one of the
-    two files was edited or belongs to another export, and neither is preferred.
+    The YAML and the safetensors of one export hold the same values up to the round-off
+    of their parameterisations (e.g. log σ) in the dtype the filter was exported in
+    (``rtol`` = 1e-9 for float64; :func:`torchekf.io.load_params` passes 1e-5 for a
+    float32 export, whose YAML values were computed in float32); anything larger means
+    one of the two files was edited or belongs to another export, and neither is
+    preferred.
 
     Raises:
         ParamsFileError: naming the first entry that differs.
@@ -253,7 +260,7 @@ def check_tensors_agree(
     for key in sorted(set(a) | set(b)):
         va, vb = a.get(key), b.get(key)
         if isinstance(va, (int, float)) and isinstance(vb, (int, float)):
-            if not abs(va - vb) <= 1e-9 * max(abs(va), abs(vb), 1e-12):
+            if not abs(va - vb) <= rtol * max(abs(va), abs(vb), 1e-12):
                 raise ParamsFileError(
                     f"{st_path.name} disagrees with {yaml_path.name} at {key}: {vb!r} in the "
                     f"safetensors, {va!r} in the YAML; re-export both or delete the "

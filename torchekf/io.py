@@ -303,4 +303,8 @@ def _load_exact_state(ekf: ExtendedKalmanFilter, yaml_path: Path, st_path: Path)
         raise ParamsFileError(
             f"{st_path} does not fit the filter described by {yaml_path.name}: {err}"
         ) from err
-    check_tensors_agree(from_yaml, filter_spec(ekf), yaml_path, st_path)
+    # A float32 export's YAML holds values computed in float32 (e.g. σ² from log σ): the
+    # same state read into another dtype differs from them by float32 round-off.
+    exported = [v for v in state.values() if v.is_floating_point()]
+    single = any(torch.finfo(v.dtype).eps > 1e-10 for v in exported)
+    check_tensors_agree(from_yaml, filter_spec(ekf), yaml_path, st_path, 1e-5 if single else 1e-9)
