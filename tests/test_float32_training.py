@@ -80,7 +80,8 @@ def test_float32_training_learns_the_float64_values(tmp_path):
 def test_float32_camera_training_reaches_a_stationary_point(tmp_path):
     """8 × 50 steps, 6 epochs in float32; the float64 gradient of the innovation NLL at the
     learned values must be small. A float64 run of the same data and epochs reaches
-    max |∂L/∂θ| ≈ 1e-5; the float32 run stops from epoch 4 on at ≈ 8e-2."""
+    max |∂L/∂θ| ≈ 1e-5; the float32 run stops from epoch 4 on at ≈ 3e-2 (≈ 8e-2 before
+    the loss was summed in float64)."""
     config = CONFIG_DIR / "diffdrive_camera.yaml"
     size = ["--data.simulation.num_sequences", "8", "--data.simulation.num_steps", "50"]
     quiet_fit(

@@ -50,20 +50,25 @@ def filter_loss(
     * ``innovation_nll``: −(1/BT) Σ log p(y_t | y_<t) — needs no ground truth.
     * ``state_nll``: (1/BT) Σ ½ (eᵀP⁻¹e + log det P + d log 2π), e = local(x̂, x).
     * ``state_mse``: (1/BT) Σ ‖e‖² (identifies only ratios of P₀, Q, R).
+
+    Returns a float64 scalar for a filter of any dtype.
     """
+    # Summed in float64 whatever the filter's dtype: a float32 sum of B·T terms has
+    # round-off far above the differences L-BFGS's line search compares.
     steps = result.mean.shape[0] * result.mean.shape[1]
     if loss == "innovation_nll":
-        return -result.log_likelihood.sum() / steps
+        return -result.log_likelihood.double().sum() / steps
     if "states" not in batch:
         raise ValueError(f"loss {loss!r} needs ground-truth 'states' in the data")
     err = ekf.motion.state_space.local(result.mean, batch["states"])
     if loss == "state_mse":
-        return err.pow(2).sum() / steps
+        return err.pow(2).sum(-1).double().sum() / steps
     chol = torch.linalg.cholesky(result.cov)
     white = torch.linalg.solve_triangular(chol, err[..., None], upper=False)[..., 0]
     logdet = 2 * torch.log(chol.diagonal(dim1=-2, dim2=-1)).sum(-1)
     d = err.shape[-1]
-    return 0.5 * (white.pow(2).sum(-1) + logdet + d * math.log(2 * math.pi)).sum() / steps
+    per_step = white.pow(2).sum(-1) + logdet + d * math.log(2 * math.pi)
+    return 0.5 * per_step.double().sum() / steps
 
 
 class EKFLearner(L.LightningModule):
