@@ -433,6 +433,9 @@ case("config-loss", ConfigError, "loss must be one of", "'mae'")(lambda t: learn
 case("config-optimizer-key", ConfigError, "unknown key(s) ['momentum']")(
     lambda t: learner(optimizer={"name": "adam", "momentum": 0.9})
 )
+case("config-line-search", ConfigError, "optimizer.line_search", "'wolfe'", "approximate_wolfe")(
+    lambda t: learner(optimizer={"name": "lbfgs", "line_search": "wolfe"})
+)
 case("config-gate-from-epoch", ConfigError, "gate_from_epoch", "'soon'", "'converged'")(
     lambda t: learner(gate_from_epoch="soon")
 )

@@ -71,20 +71,17 @@ def test_float32_training_learns_the_float64_values(tmp_path):
         assert learned32[key] == pytest.approx(value, rel=0.01), key
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: float32 L-BFGS training of diffdrive_camera stalls at a non-stationary "
-    "point (the carried-over L-BFGS state makes every later epoch's line search return no "
-    "decrease; a fresh L-BFGS keeps descending)",
-)
 def test_float32_camera_training_reaches_a_stationary_point(tmp_path):
-    """8 × 50 steps, 6 epochs in float32; the float64 gradient of the innovation NLL at the
-    learned values must be small. A float64 run of the same data and epochs reaches
-    max |∂L/∂θ| ≈ 1e-5; the float32 run stops from epoch 4 on at ≈ 3e-2 (≈ 8e-2 before
-    the loss was summed in float64)."""
+    """8 × 50 steps, 6 epochs in float32 (its default line search, approximate Wolfe:
+    torchekf.optim); the float64 gradient of the run's own objective — its training
+    data, simulated in float32, and the learned values, both read into float64 — must be
+    small. Measured: max |∂L/∂θ| = 3.2e-4; the float64 run of the same epochs reaches
+    8.3e-5, and torch's strong-Wolfe search in float32 stalls at 3.4e-2 (its sufficient-
+    decrease test compares loss values that float32 round-off blurs). The float64-simulated
+    data are not that objective: on them the float32 run measures 1.4e-3."""
     config = CONFIG_DIR / "diffdrive_camera.yaml"
     size = ["--data.simulation.num_sequences", "8", "--data.simulation.num_steps", "50"]
-    quiet_fit(
+    cli = quiet_fit(
         config,
         tmp_path,
         *size,
@@ -97,9 +94,9 @@ def test_float32_camera_training_reaches_a_stationary_point(tmp_path):
         "--data.dtype",
         "float32",
     )
-    sim = yaml.safe_load(config.read_text())["data"]["simulation"]
-    sim.update(num_sequences=8, num_steps=50)
-    data, _ = simulate_from_spec(sim)
+    data = cli.datamodule.train_data
+    assert data["controls"].dtype == torch.float32
+    data = {k: v.double() if v.is_floating_point() else v for k, v in data.items()}
     learned, _ = load_params(tmp_path / "learned.yaml", dtype=torch.float64)
     res = run_npz(learned, data)
     (-res.log_likelihood.mean()).backward()

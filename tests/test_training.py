@@ -362,3 +362,24 @@ def test_standard_errors_rows_per_pass_must_be_a_positive_integer(tmp_path):
             "--trainer.fast_dev_run",
             "true",
         )
+
+
+@pytest.mark.parametrize(
+    ("dtype", "line_search", "expected"),
+    [
+        ("float64", None, "strong_wolfe"),
+        ("float32", None, "approximate_wolfe"),
+        ("float64", "approximate_wolfe", "approximate_wolfe"),
+        ("float32", "strong_wolfe", "strong_wolfe"),
+    ],
+)
+def test_line_search_defaults_by_dtype(dtype, line_search, expected):
+    """float64 keeps torch's strong-Wolfe L-BFGS (so its fits are unchanged); float32
+    gets the round-off-tolerant search; an explicit choice wins."""
+    from training.module import EKFLearner
+
+    spec = yaml.safe_load((CONFIG_DIR / "linear_cv.yaml").read_text())["model"]["filter"]
+    optimizer = {"name": "lbfgs", **({"line_search": line_search} if line_search else {})}
+    opt = EKFLearner(filter=spec, dtype=dtype, optimizer=optimizer).configure_optimizers()
+    assert isinstance(opt, torch.optim.LBFGS)
+    assert opt.line_search_fn == expected

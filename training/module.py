@@ -18,6 +18,7 @@ from torchekf.fisher import format_errors
 from torchekf.fisher import standard_errors as fisher_standard_errors
 from torchekf.io import run_on_data
 from torchekf.memory import return_freed_memory
+from torchekf.optim import LBFGS, LINE_SEARCHES
 from torchekf.plots import plot_convergence, plot_filter_run
 from torchekf.report import (
     format_table,
@@ -78,10 +79,13 @@ class EKFLearner(L.LightningModule):
         filter: the filter spec with the *initial* values (see :mod:`torchekf.spec`).
         loss: one of ``innovation_nll`` (default), ``state_nll``, ``state_mse``.
         optimizer: ``{name: lbfgs, lr, max_iter, history_size, tolerance_grad,
-            tolerance_change}`` (full-batch L-BFGS with a strong-Wolfe line search, the
-            default; the tolerances default to 1e-10 and 1e-14, which reach the exact
-            optimum; a noisier loss such as EKF-SLAM's stops sooner with a larger
-            ``tolerance_change``) or ``{name: adam, lr}``.
+            tolerance_change, line_search}`` (full-batch L-BFGS, the default; the
+            tolerances default to 1e-10 and 1e-14, which reach the exact optimum; a
+            noisier loss such as EKF-SLAM's stops sooner with a larger
+            ``tolerance_change``; ``line_search`` is ``strong_wolfe`` — torch's, the
+            default in float64 — or ``approximate_wolfe``, which tolerates the loss's
+            round-off, the default in float32: :mod:`torchekf.optim`) or
+            ``{name: adam, lr}``.
         export_path: where the learned params (``.yaml`` + ``.safetensors``) are written
             at the end of fitting; None to skip.
         dtype: ``float64`` (default) or ``float32``.
@@ -164,6 +168,7 @@ class EKFLearner(L.LightningModule):
                 "history_size",
                 "tolerance_grad",
                 "tolerance_change",
+                "line_search",
             },
             "adam": {"name", "lr"},
         }
@@ -172,6 +177,12 @@ class EKFLearner(L.LightningModule):
         unknown = set(self.optimizer_spec) - allowed[name]
         if unknown:
             raise ConfigError(f"unknown key(s) {sorted(unknown)} in optimizer ({name})")
+        line_search = self.optimizer_spec.get("line_search")
+        if line_search is not None and line_search not in LINE_SEARCHES:
+            raise ConfigError(
+                f"optimizer.line_search must be one of {list(LINE_SEARCHES)} or null "
+                f"(by dtype), got {line_search!r}"
+            )
         self.save_hyperparameters()
         self.loss_name = loss
         self.export_path = export_path
@@ -383,12 +394,15 @@ class EKFLearner(L.LightningModule):
         params = [p for p in self.ekf.parameters() if p.requires_grad]
         if spec.get("name", "lbfgs") == "adam":
             return torch.optim.Adam(params, lr=float(spec.get("lr", 0.05)))
-        return torch.optim.LBFGS(
+        # float32 round-off in the loss hides the last decreases from the strong-Wolfe
+        # test of loss values (torchekf.optim); float64 keeps torch's search unchanged.
+        default = "approximate_wolfe" if self.hparams.dtype == "float32" else "strong_wolfe"
+        return LBFGS(
             params,
             lr=float(spec.get("lr", 1.0)),
             max_iter=int(spec.get("max_iter", 20)),
             history_size=int(spec.get("history_size", 20)),
-            line_search_fn="strong_wolfe",
+            line_search_fn=spec.get("line_search") or default,
             tolerance_grad=float(spec.get("tolerance_grad", 1e-10)),
             tolerance_change=float(spec.get("tolerance_change", 1e-14)),
         )
