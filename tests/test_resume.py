@@ -9,6 +9,10 @@ import pytest
 import torch
 from helpers import quiet_fit
 
+# A resumed fit writes to a directory of its own (so that the two runs' files do not mix),
+# and Lightning says that it will not carry the old directory's checkpoint list over.
+pytestmark = pytest.mark.filterwarnings("ignore:The dirpath has changed:UserWarning")
+
 CONFIG = Path("configs/linear_cv.yaml")
 EPOCHS = 3
 # Few sequences, and max_iter 4 so that no epoch converges: every epoch's L-BFGS step

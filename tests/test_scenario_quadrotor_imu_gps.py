@@ -5,7 +5,9 @@ learned σ ×3 / ÷3) it learns the velocity, gyro-bias and accel-bias process n
 both sensors' R, while the σ the config fixes stay exactly where they are.
 
 Tolerances: the reduced run has half the default data (256 instead of 512 sequences of
-100 steps) and 2 epochs (the default run has converged after 2). The default run's worst
+100 steps) and 1 epoch (measured on these data: every learned σ after 1 epoch is within
+0.2 % of its value after 2 — worst errors Q +4.0 %, R −0.85 % against +3.9 % and
+−0.85 % — at half the time). The default run's worst
 learned σ error is ≈ 4 % (horizontal velocity noise, the least informed parameter:
 its sampling error is ≈ 2–2.6 %); with half the data that grows by √2, so σ are held to
 10 % and R (far better informed, ≤ 1 % by default) to 3 %.
@@ -25,7 +27,7 @@ CONFIG = Path(__file__).resolve().parent.parent / "configs" / "quadrotor_imu_gps
 def test_quadrotor_learns_process_noise_biases_and_both_sensor_noises(tmp_path):
     extra = [
         "--trainer.max_epochs",
-        "2",
+        "1",
         "--data.simulation.num_sequences",
         "256",
         "--data.num_val_sequences",

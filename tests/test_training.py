@@ -41,11 +41,15 @@ def test_config_discovery_finds_every_documented_config():
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)
 def test_every_config_runs_with_fast_dev_run(config, tmp_path):
+    # Eager: compiling the step for one evaluation cost 70 s of diffdrive_camera's 72 s;
+    # the reduced camera run below trains through the config's compile_training.
     cli = quiet_fit(
         config,
         tmp_path,
         "--trainer.fast_dev_run",
         "true",
+        "--model.compile_training",
+        "false",
         "--data.simulation.num_sequences",
         "4",
         "--data.simulation.num_steps",
