@@ -13,6 +13,30 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 
 
+# The slowest files first, slowest to fastest (per-file sums of `pytest --durations=0`, 2
+# workers on 2 cores: 285 s down to 44 s), the rest after them in their usual order. With
+# `--dist loadfile` a file runs whole on one worker, and xdist's default order (most tests
+# first, pyproject's `--no-loadscope-reorder` turns it off) left the one-test scenario
+# files for last, one worker busy with them while the other idled: a longest-first order
+# keeps both busy to the end.
+SLOWEST_FIRST = (
+    "test_lean_step.py",
+    "test_scenario_se3_stereo.py",
+    "test_float32_long_runs.py",
+    "test_training.py",
+    "test_scenario_quadrotor_imu_gps.py",
+    "test_gating.py",
+    "test_scenarios_planar.py",
+    "test_float32_training.py",
+    "test_ddp.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest
+
+
 @pytest.fixture(autouse=True)
 def float64_default():
     """Tests run in float64 (the library's training default); restored afterwards."""
