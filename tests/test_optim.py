@@ -9,7 +9,13 @@ import math
 import pytest
 import torch
 
-from torchekf.optim import LBFGS, _cubic_minimiser, _Point, _secant_root, approximate_wolfe_search
+from torchekf.optim import (
+    LBFGS,
+    LinePoint,
+    _cubic_minimiser,
+    _secant_root,
+    approximate_wolfe_search,
+)
 
 
 def rosenbrock(x: torch.Tensor) -> torch.Tensor:
@@ -115,7 +121,7 @@ def test_round_off_in_the_loss(line_search):
 
 def line(phi, dphi):
     def evaluate(t):
-        return _Point(t, phi(t), torch.zeros(1), dphi(t))
+        return LinePoint(t, phi(t), torch.zeros(1), dphi(t))
 
     return evaluate
 
@@ -148,7 +154,7 @@ def test_search_without_an_acceptable_step_stays_put():
     """A direction along which the loss only rises (a wrong slope): after max_evals the
     search returns the start, t = 0."""
     evaluate = line(lambda t: 1.0 + t, lambda t: 1.0)
-    start = _Point(0.0, 1.0, torch.zeros(1), -1.0)
+    start = LinePoint(0.0, 1.0, torch.zeros(1), -1.0)
     found, evals = approximate_wolfe_search(evaluate, start, 1.0, max_evals=6)
     assert found is start and evals <= 6
 
@@ -157,13 +163,13 @@ def test_interpolants_are_exact():
     """The cubic through two points of a cubic is that cubic, and the slopes' secant of a
     quadratic is exact: both give the true minimiser."""
     cubic = (lambda t: (t - 1) ** 3 - 3 * (t - 1), lambda t: 3 * (t - 1) ** 2 - 3)
-    a, b = (_Point(t, cubic[0](t), torch.zeros(1), cubic[1](t)) for t in (0.5, 3.0))
+    a, b = (LinePoint(t, cubic[0](t), torch.zeros(1), cubic[1](t)) for t in (0.5, 3.0))
     assert _cubic_minimiser(a, b) == pytest.approx(2.0, abs=1e-12)
-    a, b = (_Point(t, (t - 3) ** 2, torch.zeros(1), 2 * (t - 3)) for t in (0.0, 5.0))
+    a, b = (LinePoint(t, (t - 3) ** 2, torch.zeros(1), 2 * (t - 3)) for t in (0.0, 5.0))
     assert _secant_root(a, b) == pytest.approx(3.0, abs=1e-12)
     assert _cubic_minimiser(a, b) == pytest.approx(3.0, abs=1e-12)
-    flat = _Point(1.0, 0.0, torch.zeros(1), 1.0)
-    assert _secant_root(flat, _Point(2.0, 1.0, torch.zeros(1), 1.0)) is None
+    flat = LinePoint(1.0, 0.0, torch.zeros(1), 1.0)
+    assert _secant_root(flat, LinePoint(2.0, 1.0, torch.zeros(1), 1.0)) is None
 
 
 def test_checkpoint_resume_continues_the_same_iterates():
@@ -196,4 +202,4 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="epsilon must be >= 0, got -1"):
         LBFGS([x], line_search_fn="approximate_wolfe", epsilon=-1.0)
     with pytest.raises(ValueError, match="must descend"):
-        approximate_wolfe_search(line(math.exp, math.exp), _Point(0.0, 1.0, x, 1.0), 1.0)
+        approximate_wolfe_search(line(math.exp, math.exp), LinePoint(0.0, 1.0, x, 1.0), 1.0)

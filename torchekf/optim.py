@@ -34,7 +34,7 @@ LINE_SEARCHES = ("strong_wolfe", "approximate_wolfe")
 
 
 @dataclass
-class _Point:
+class LinePoint:
     """One evaluation along the search direction: step t, loss φ(t), flat gradient and
     directional derivative φ'(t)."""
 
@@ -44,7 +44,7 @@ class _Point:
     slope: float
 
 
-def _cubic_minimiser(a: _Point, b: _Point) -> float | None:
+def _cubic_minimiser(a: LinePoint, b: LinePoint) -> float | None:
     """Minimiser of the cubic through (t, φ, φ') at ``a`` and ``b``; None if that cubic
     has no local minimum.
 
@@ -63,7 +63,7 @@ def _cubic_minimiser(a: _Point, b: _Point) -> float | None:
     return b.t - (b.t - a.t) * (b.slope + d2 - d1) / denom
 
 
-def _secant_root(a: _Point, b: _Point) -> float | None:
+def _secant_root(a: LinePoint, b: LinePoint) -> float | None:
     """Zero of the line through (t_a, φ'(a)) and (t_b, φ'(b)): the minimiser of the
     quadratic model fitted to the slopes alone (no loss values, which round-off blurs)."""
     if b.slope == a.slope:
@@ -72,15 +72,15 @@ def _secant_root(a: _Point, b: _Point) -> float | None:
 
 
 def approximate_wolfe_search(
-    evaluate: Callable[[float], _Point],
-    start: _Point,
+    evaluate: Callable[[float], LinePoint],
+    start: LinePoint,
     t: float,
     *,
     delta: float = 0.1,
     sigma: float = 0.9,
     epsilon: float = 1e-6,
     max_evals: int = 25,
-) -> tuple[_Point, int]:
+) -> tuple[LinePoint, int]:
     """Find a step along a descent direction meeting the Wolfe or approximate Wolfe
     conditions (module docstring).
 
@@ -93,9 +93,9 @@ def approximate_wolfe_search(
         max_evals: evaluations at most.
 
     Returns:
-        the accepted point — or, if none was found within ``max_evals``, the lowest
-        descending point seen (``start`` itself when there was none) — and the number
-        of evaluations made.
+        the accepted point — or, if none was found within ``max_evals``, the lower end
+        of the last bracket (the last point that descended below the ceiling; ``start``
+        itself when there was none) — and the number of evaluations made.
 
     The search brackets and then narrows an interval [lo, hi] where lo descends
     (φ'(lo) < 0) below the ceiling φ(0) + ε and hi either ascends (φ'(hi) ≥ 0) or lies
@@ -110,14 +110,14 @@ def approximate_wolfe_search(
     wolfe_drop, low_slope = delta * start.slope, sigma * start.slope
     high_slope = (2 * delta - 1) * start.slope
 
-    def accepted(p: _Point) -> bool:
+    def accepted(p: LinePoint) -> bool:
         if p.slope < low_slope:
             return False
         wolfe = p.loss <= start.loss + p.t * wolfe_drop
         approximate = p.loss <= ceiling and p.slope <= high_slope
         return wolfe or approximate
 
-    def descends(p: _Point) -> bool:
+    def descends(p: LinePoint) -> bool:
         return p.slope < 0 and p.loss <= ceiling
 
     lo, hi, evals = start, None, 0
@@ -273,16 +273,16 @@ class LBFGS(torch.optim.LBFGS):
 
             start = [p.clone() for p in self._params]
 
-            def evaluate(step: float, d: torch.Tensor = d, start: list = start) -> _Point:
+            def evaluate(step: float, d: torch.Tensor = d, start: list = start) -> LinePoint:
                 self._move(start, step, d)
                 value = float(closure())
                 g = self._flat_grad()
                 self._move(start, 0.0, d)
-                return _Point(step, value, g, float(g.double().dot(d.double())))
+                return LinePoint(step, value, g, float(g.double().dot(d.double())))
 
             found, used = approximate_wolfe_search(
                 evaluate,
-                _Point(0.0, loss, grad, slope),
+                LinePoint(0.0, loss, grad, slope),
                 t,
                 epsilon=self.epsilon,
                 max_evals=max(max_eval - evals, 1),
