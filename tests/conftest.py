@@ -13,8 +13,8 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 
 
-# The slowest files first, slowest to fastest (per-file sums of `pytest --durations=0`, 2
-# workers on 2 cores: 285 s down to 44 s), the rest after them in their usual order. With
+# The slowest files first, slowest to fastest (per-file sums of `pytest --durations=80`, 2
+# workers on 2 cores: ≈ 285 s down to 44 s), the rest after them in their usual order. With
 # `--dist loadfile` a file runs whole on one worker, and xdist's default order (most tests
 # first, pyproject's `--no-loadscope-reorder` turns it off) left the one-test scenario
 # files for last, one worker busy with them while the other idled: a longest-first order

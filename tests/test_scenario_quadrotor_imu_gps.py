@@ -7,7 +7,7 @@ both sensors' R, while the σ the config fixes stay exactly where they are.
 Tolerances: the reduced run has half the default data (256 instead of 512 sequences of
 100 steps) and 1 epoch (measured on these data: every learned σ after 1 epoch is within
 0.2 % of its value after 2 — worst errors Q +4.0 %, R −0.85 % against +3.9 % and
-−0.85 % — at half the time). The default run's worst
+−0.84 % — at half the time). The default run's worst
 learned σ error is ≈ 4 % (horizontal velocity noise, the least informed parameter:
 its sampling error is ≈ 2–2.6 %); with half the data that grows by √2, so σ are held to
 10 % and R (far better informed, ≤ 1 % by default) to 3 %.

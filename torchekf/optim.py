@@ -182,7 +182,6 @@ class LBFGS(torch.optim.LBFGS):
             )
         if not epsilon >= 0:
             raise ValueError(f"epsilon must be >= 0, got {epsilon}")
-        approximate = line_search_fn == "approximate_wolfe"
         super().__init__(
             params,
             lr=lr,
@@ -191,33 +190,16 @@ class LBFGS(torch.optim.LBFGS):
             tolerance_grad=tolerance_grad,
             tolerance_change=tolerance_change,
             history_size=history_size,
-            line_search_fn=None if approximate else line_search_fn,
+            line_search_fn=None if line_search_fn == "approximate_wolfe" else line_search_fn,
         )
         self.line_search_fn = line_search_fn
-        self._approximate = approximate
         self.epsilon = float(epsilon)
-
-    def _flat_grad(self) -> torch.Tensor:
-        return torch.cat(
-            [
-                torch.zeros_like(p).flatten() if p.grad is None else p.grad.flatten()
-                for p in self._params
-            ]
-        )
-
-    def _move(self, start: list[torch.Tensor], step: float, direction: torch.Tensor) -> None:
-        """Set the parameters to ``start + step · direction``."""
-        offset = 0
-        for p, p0 in zip(self._params, start, strict=True):
-            n = p.numel()
-            torch.add(p0, direction[offset : offset + n].view_as(p), alpha=step, out=p)
-            offset += n
 
     @torch.no_grad()
     def step(self, closure):  # type: ignore[override]
         """One L-BFGS step (up to ``max_iter`` iterations); ``closure`` re-evaluates the
         loss and its gradients and returns the loss."""
-        if not self._approximate:
+        if self.line_search_fn != "approximate_wolfe":
             return super().step(closure)
         closure = torch.enable_grad()(closure)
         group = self.param_groups[0]
@@ -232,7 +214,7 @@ class LBFGS(torch.optim.LBFGS):
         loss = float(orig_loss)
         evals = 1
         state["func_evals"] += 1
-        grad = self._flat_grad()
+        grad = self._gather_flat_grad()
         if grad.abs().max() <= tol_grad:
             return orig_loss
 
@@ -271,13 +253,11 @@ class LBFGS(torch.optim.LBFGS):
             if slope > -tol_change:
                 break
 
-            start = [p.clone() for p in self._params]
+            start = self._clone_param()
 
             def evaluate(step: float, d: torch.Tensor = d, start: list = start) -> LinePoint:
-                self._move(start, step, d)
-                value = float(closure())
-                g = self._flat_grad()
-                self._move(start, 0.0, d)
+                # torch's helper: parameters to start + step·d, closure, parameters back.
+                value, g = self._directional_evaluate(closure, start, step, d)
                 return LinePoint(step, value, g, float(g.double().dot(d.double())))
 
             found, used = approximate_wolfe_search(
@@ -288,7 +268,7 @@ class LBFGS(torch.optim.LBFGS):
                 max_evals=max(max_eval - evals, 1),
             )
             t, loss, grad = found.t, found.loss, found.grad
-            self._move(start, t, d)
+            self._add_grad(t, d)
             evals += used
             state["func_evals"] += used
             if (
