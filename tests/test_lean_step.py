@@ -8,7 +8,7 @@ from helpers import camera_data, camera_filter, run_camera
 from torch.profiler import ProfilerActivity, profile
 
 import torchekf.filter as filter_module
-from torchekf.filter import ExtendedKalmanFilter, measured_blocks, packed_blocks
+from torchekf.filter import ExtendedKalmanFilter, measured_blocks, temporarily
 from torchekf.fisher import nll_hessian
 
 # The ops by which a tensor value reaches Python (a host synchronisation on a GPU).
@@ -63,10 +63,14 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
     ``compile_step``'s padding and dynamic row count; the covariance form's padded)."""
     ekf = VARIANTS[variant]()
     data = camera_data(ekf, 3, 2)
-    present = measured_blocks(data["meas_camera"], data["mask_camera"])
-    blocks, live = packed_blocks(present, [form == "information"] * 2, fixed=True)[0]
-    assert (blocks is None) == (form == "covariance")
     order = ("camera",)
+    with temporarily(ekf, compile_step=True):
+        plan = ekf.update_schedule(
+            {"camera": data["meas_camera"]}, {"camera": data["mask_camera"]}, order, form
+        )["camera"]
+    assert (plan.blocks[0] is None) == (form == "covariance")
+    # The information form's camera returns its per-block outputs by row.
+    assert (plan.triples is None) == (form == "covariance")
     chol = ekf.measurement_noise["camera"].cholesky()
     explanation = torch._dynamo.explain(ekf._step)(
         data["initial_mean"],
@@ -78,9 +82,11 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
         (chol,),
         float(data["dt"]),
         order,
-        (5,),
-        (blocks,),
-        (live,),
+        (plan.kept[0],),
+        (plan.blocks[0],),
+        (plan.live[0],),
+        (plan.rows[0],),
+        (plan.triples is not None,),
         True,
         form,
         False,

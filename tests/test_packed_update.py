@@ -43,7 +43,7 @@ def one_step(seed: int = 0):
     return ekf, mean, cov, z, mask
 
 
-def run(ekf, mean, cov, z, mask, gate, blocks=None, live=None):
+def run(ekf, mean, cov, z, mask, gate, blocks=None, live=None, **packed):
     """The update's outputs and the gradients of its log-likelihood (with a weighted
     innovation term, so that innovations and S reach the gradient too)."""
     modules = (ekf.sensors["camera"], ekf.measurement_noise["camera"])
@@ -60,6 +60,7 @@ def run(ekf, mean, cov, z, mask, gate, blocks=None, live=None):
         None if blocks is not None else mask,
         blocks=blocks,
         live=live,
+        **packed,
         **gate,
     )
     loss = res.log_likelihood.sum() + res.innovation.pow(2).sum() + res.innovation_cov.sum()
@@ -103,6 +104,67 @@ def test_packed_update_is_the_padded_update(gate, padding, samples):
     for a, b in zip(padded_grads, packed_grads):
         assert a.abs().max() > 0
         torch.testing.assert_close(b, a, rtol=1e-11, atol=1e-11)
+
+
+def padded_rows(z, mask):
+    """The measured (sample, block) pairs of one step with two padding rows after them,
+    one of which points at the measured block (0, k) and must not overwrite it."""
+    blocks = torch.nonzero(measured_blocks(z, mask))
+    first = blocks[blocks[:, 0] == 0][0]
+    extra = torch.stack((first, torch.tensor([2, 5])))
+    live = torch.cat((torch.ones(len(blocks), dtype=torch.bool), torch.zeros(2, dtype=torch.bool)))
+    return torch.cat((blocks, extra)), live
+
+
+@pytest.mark.parametrize("gate", GATES)
+def test_update_by_row_with_gathered_measurements_is_the_padded_update(gate):
+    """``by_row``: the per-block outputs come back as rows in the order of ``blocks``;
+    scattered to their blocks (padding rows left out) they are the padded update's, and
+    so are the gradients, with z given as the caller's gathered rows
+    (``block_measurements``)."""
+    ekf, mean, cov, z, mask = one_step()
+    blocks, live = padded_rows(z, mask)
+    gathered = z[blocks[:, 0], blocks[:, 1]].clone()
+    gathered[~live] = 0.0  # padding rows' z is never read
+    padded, padded_grads = run(ekf, mean, cov, z, mask, GATES[gate])
+    rows, row_grads = run(
+        ekf,
+        mean,
+        cov,
+        z,
+        mask,
+        GATES[gate],
+        blocks,
+        live,
+        block_measurements=gathered,
+        by_row=True,
+    )
+    for name in FIELDS[:5]:
+        torch.testing.assert_close(
+            getattr(rows, name), getattr(padded, name), rtol=1e-12, atol=1e-12
+        )
+    sample, block = blocks[live].unbind(-1)
+    for name in ("innovation", "innovation_cov", "used", "gated"):
+        value, expected = getattr(rows, name), getattr(padded, name)
+        assert value.shape == (len(blocks), 1) + expected.shape[2:], name
+        scattered = torch.zeros_like(expected).index_put((sample, block), value[live, 0])
+        torch.testing.assert_close(scattered, expected, rtol=1e-12, atol=1e-12, msg=name)
+    for a, b in zip(padded_grads, row_grads):
+        torch.testing.assert_close(b, a, rtol=1e-11, atol=1e-11)
+
+
+def test_by_row_and_gathered_measurements_need_blocks_and_rows_of_their_shape():
+    ekf, mean, cov, z, mask = one_step()
+    blocks, live = padded_rows(z, mask)
+    args = (mean, cov, ekf.sensors["camera"], ekf.measurement_noise["camera"].cholesky(), z)
+    with pytest.raises(ValueError, match="by_row and block_measurements need blocks"):
+        update(*args, mask, by_row=True)
+    with pytest.raises(ValueError, match="by_row and block_measurements need blocks"):
+        update(*args, mask, block_measurements=z[0])
+    with pytest.raises(
+        ValueError, match=rf"block_measurements must have shape \({len(blocks)}, 3\).*got \(4, 3\)"
+    ):
+        update(*args, blocks=blocks, live=live, block_measurements=z[0, :4])
 
 
 def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
@@ -151,6 +213,42 @@ def test_measured_triples_are_the_measured_blocks_of_the_run(layout):
     expected = torch.nonzero(measured_blocks(z, mask).transpose(0, 1))
     assert torch.equal(core.measured_triples(z, mask), expected)
     assert 0 < len(expected) < z[..., 0].numel()
+    triples, rows = core.measured_rows(z, mask)
+    t, b, k = triples.unbind(-1)
+    assert torch.equal(triples, expected) and torch.equal(rows, z[b, t, k])
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_schedule_returns_a_many_block_sensor_by_row_and_the_filter_scatters_it(compiled):
+    """The camera's information-form updates all run packed, so its steps return their
+    per-block outputs by row; the schedule's triples and live flags put them back: the
+    masks, innovations and S equal the padded form's (the covariance form unpacks every
+    step itself), with ``compile_step``'s padding rows too (left out by ``real``); a step
+    with nothing measured returns no rows."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3, steps=8)
+    data["mask_camera"][:, 2] = False  # a step without measurements
+    # A step with one measured block (padded to 2 rows when compiled).
+    data["mask_camera"][1:, 5] = False
+    seen = torch.nonzero(measured_blocks(data["meas_camera"][0, 5], data["mask_camera"][0, 5]))
+    data["mask_camera"][0, 5, seen[1:, 0]] = False
+    z = {"camera": data["meas_camera"]}
+    masks = {"camera": data["mask_camera"]}
+    with core.temporarily(ekf, compile_step=compiled):
+        plan = ekf.update_schedule(z, masks, ("camera",))["camera"]
+    assert plan.triples is not None and plan.blocks[2] is None and plan.kept[2] == 0
+    assert torch.equal(plan.triples, core.measured_triples(z["camera"], masks["camera"]))
+    if compiled:
+        assert plan.real is not None and (~plan.real).sum() > 0
+        assert len(plan.blocks[5]) == 2 and plan.live[5].tolist() == [True, False]
+    assert ekf.update_schedule(z, masks, ("camera",), "covariance")["camera"].triples is None
+    by_row = run_camera(ekf, data)
+    unpacked = run_camera(ekf, data, update_form="covariance")
+    assert by_row.masks["camera"][:, 5].sum() == 1
+    for name in ("masks", "innovations", "innovation_covs"):
+        torch.testing.assert_close(
+            getattr(by_row, name)["camera"], getattr(unpacked, name)["camera"], rtol=0, atol=1e-10
+        )
 
 
 @pytest.mark.parametrize(

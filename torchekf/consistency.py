@@ -117,7 +117,7 @@ def run_per_sensor(
     masks = masks or {}
     process_cov = ekf.process_noise.matrix()
     chols = {name: ekf.measurement_noise[name].cholesky() for name in measurements}
-    kept, packed = ekf.update_schedule(measurements, masks, tuple(measurements))
+    schedules = ekf.update_schedule(measurements, masks, tuple(measurements))
     mean, cov = initial_mean, initial_cov
     means, covs = [], []
     nis: dict[str, list[Tensor]] = {name: [] for name in measurements}
@@ -126,6 +126,7 @@ def run_per_sensor(
         mean, cov = predict(mean, cov, ekf.motion, process_cov, controls[:, t], dt)
         for name, z in measurements.items():
             mask = masks[name][:, t] if name in masks else None
+            plan = schedules[name]
             res = update(
                 mean,
                 cov,
@@ -134,9 +135,10 @@ def run_per_sensor(
                 z[:, t],
                 mask,
                 return_innovation_cov=False,
-                num_kept=kept[name][t],
-                blocks=packed[name][t][0],
-                live=packed[name][t][1],
+                num_kept=plan.kept[t],
+                blocks=plan.blocks[t],
+                live=plan.live[t],
+                block_measurements=plan.rows[t],
             )
             mean, cov = res.mean, res.cov
             nis[name].append(res.nis)

@@ -77,6 +77,8 @@ __all__ = [
     "trimmed_log_likelihood",
     "temporarily",
     "measured_triples",
+    "measured_rows",
+    "SensorSchedule",
     "GATE_MODES",
     "GATE_STATISTICS",
 ]
@@ -178,6 +180,9 @@ class UpdateResult:
         used: the mask that was applied ``(B, K)``.
         gated: measured blocks beyond the χ² gate ``(B, K)``: rejected (mode "reject") or
             down-weighted and still used (mode "huber").
+
+    With :func:`update`'s ``by_row``, ``innovation``, ``innovation_cov``, ``used`` and
+    ``gated`` are rows ``(N, 1, …)``, one per row of its ``blocks``.
     """
 
     mean: Tensor
@@ -208,6 +213,8 @@ def update(
     num_kept: int | None = None,
     blocks: Tensor | None = None,
     live: Tensor | None = None,
+    block_measurements: Tensor | None = None,
+    by_row: bool = False,
     checked: bool = True,
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
@@ -262,6 +269,14 @@ def update(
             padded update. None: padded.
         live: with ``blocks``, bool ``(N,)``: false for padding rows (at least 2 rows for
             ``torch.compile``), which change nothing; None: all live.
+        block_measurements: with ``blocks``, the listed blocks' z ``(N, m)``, gathered
+            by the caller (the filter gathers a whole run's once, before its time loop:
+            one pass over z instead of a scattered read at every step); None: gathered
+            here from ``measurement``.
+        by_row: with ``blocks``, return ``innovation``, ``innovation_cov``, ``used`` and
+            ``gated`` by row, ``(N, 1, …)`` in the order of ``blocks``, instead of
+            unpacked into ``(B, K, …)`` (the filter scatters a whole run's rows once,
+            after its time loop).
         checked: True: a Cholesky factorisation that fails even with jitter raises
             :class:`~torchekf.errors.FilterDivergenceError`; False (the lean step): it
             gives NaN in its samples' outputs, with no host read (the caller checks).
@@ -292,15 +307,26 @@ def update(
             if live.dtype != torch.bool:
                 raise TypeError(f"live must be a bool tensor, got {live.dtype}")
         if blocks.shape[0] == 0:
-            return _no_update(mean, cov, measurement, return_innovation_cov)
+            return _no_update(mean, cov, measurement, return_innovation_cov, by_row)
         sample, block = blocks.unbind(-1)
         rows = BlockRows(batch, sample)
         index = block[:, None]
         present = torch.ones_like(index, dtype=torch.bool) if live is None else live[:, None]
-        measurement = measurement[sample, block][:, None]
+        if block_measurements is None:
+            measurement = measurement[sample, block][:, None]
+        else:
+            _check_shape(
+                "block_measurements",
+                block_measurements,
+                (blocks.shape[0], model.measurement_dim),
+                "N, m: one row per row of blocks",
+            )
+            measurement = block_measurements[:, None]
         pred, jac, valid = model.predict(mean.index_select(0, sample), index)
         use_covariance = False
     else:
+        if by_row or block_measurements is not None:
+            raise ValueError("by_row and block_measurements need blocks (the packed update)")
         rows = BlockRows(batch)
         present = measured_blocks(measurement, mask)
         kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
@@ -353,7 +379,7 @@ def update(
         outs = [innov, used, gated] + ([] if innov_cov is None else [innov_cov])
         if blocks is None:
             outs = [_scatter_blocks(x, index, num_blocks) for x in outs]
-        else:
+        elif not by_row:
             outs = [_unpack_blocks(x, blocks, batch, num_blocks, live is not None) for x in outs]
         innov, used, gated = outs[:3]
         innov_cov = outs[3] if innov_cov is not None else None
@@ -382,54 +408,101 @@ def packed_blocks(
         measured at t in sample order (:func:`update`'s ``blocks``); ``(None, None)``
         where the step is not packed.
     """
-    if not any(pack):
-        return [(None, None)] * present.shape[1]
-    return _packed_from_pairs(torch.nonzero(present.transpose(0, 1)), pack, fixed)
+    steps = _packed_steps(torch.nonzero(present.transpose(0, 1)), None, pack, fixed)
+    return [(blocks, live) for blocks, live, _ in steps]
 
 
-def _packed_from_pairs(
-    pairs: Tensor, pack: list[bool], fixed: bool
-) -> list[tuple[Tensor | None, Tensor | None]]:
+def _packed_steps(
+    triples: Tensor, entries: Tensor | None, pack: list[bool], fixed: bool
+) -> list[tuple[Tensor | None, Tensor | None, Tensor | None]]:
     """:func:`packed_blocks` from the run's measured (t, b, k) triples ``(P, 3)``,
-    sorted by t (:func:`measured_triples`); one entry of ``pack`` per step."""
+    sorted by t (:func:`measured_rows`), with their measurements ``(P, m)`` split by
+    step too (None: not split); one entry of ``pack`` per step. Returns per step
+    ``(blocks, live, z rows)``, all None where the step is not packed."""
     steps = len(pack)
     if not any(pack):
-        return [(None, None)] * steps
-    counts = torch.bincount(pairs[:, 0], minlength=steps)
-    per_step = pairs[:, 1:].split(counts.tolist())
-    out: list[tuple[Tensor | None, Tensor | None]] = []
-    for rows, on in zip(per_step, pack):
-        if not on or not fixed:
-            out.append((rows if on else None, None))
+        return [(None, None, None)] * steps
+    counts = torch.bincount(triples[:, 0], minlength=steps).tolist()
+    per_step = triples[:, 1:].split(counts)
+    per_step_z = entries.split(counts) if entries is not None else [None] * steps
+    out: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []
+    for pairs, z, on in zip(per_step, per_step_z, pack):
+        if not on:
+            out.append((None, None, None))
             continue
-        short = max(0, 2 - len(rows))
-        live = torch.ones(len(rows) + short, dtype=torch.bool, device=rows.device)
+        if not fixed:
+            out.append((pairs, None, z))
+            continue
+        short = max(0, 2 - len(pairs))
+        live = torch.ones(len(pairs) + short, dtype=torch.bool, device=pairs.device)
         if short:
-            live[len(rows) :] = False
-            rows = torch.cat((rows, rows.new_zeros(short, 2)))
+            live[len(pairs) :] = False
+            pairs = torch.cat((pairs, pairs.new_zeros(short, 2)))
+            z = None if z is None else torch.cat((z, z.new_zeros(short, z.shape[1])))
         # N varies from step to step: one compiled step for every N ≥ 2 (torch.compile
         # specialises sizes 0 and 1, hence the padding), not one per N.
-        torch._dynamo.mark_dynamic(rows, 0)
-        torch._dynamo.mark_dynamic(live, 0)
-        out.append((rows, live))
+        for x in (pairs, live) + (() if z is None else (z,)):
+            torch._dynamo.mark_dynamic(x, 0)
+        out.append((pairs, live, z))
     return out
+
+
+@dataclass
+class SensorSchedule:
+    """How one sensor's updates run at each of a run's T steps, decided from its masks
+    once, before the time loop (:meth:`ExtendedKalmanFilter.update_schedule`).
+
+    Attributes:
+        kept: per step K'_t, the most blocks any sample measures (0 skips the update;
+            with ``compile_step`` the run's most, one fixed shape).
+        blocks: per step the packed update's (sample, block) pairs ``(N_t, 2)``
+            (:func:`update`'s ``blocks``); None where the step runs padded.
+        live: per step the pairs' live flags ``(N_t,)``; None: all live.
+        rows: per step the pairs' measurements ``(N_t, m)``; None where not packed, or
+            where z needs a gradient (the step then reads its rows from z).
+        triples: where every update of the sensor runs packed (or is skipped), the
+            (t, b, k) of the run's measured blocks, in the order of the steps' rows
+            ``(P, 3)``: the steps return their per-block outputs by row and the filter
+            scatters them into ``(B, T, K, …)`` once, after the time loop; None: each
+            step unpacks its own.
+        real: with ``triples`` and padding rows, which of the steps' rows, concatenated
+            over t, are real ``(Σ_t N_t,)``; None: all.
+    """
+
+    kept: list[int]
+    blocks: list[Tensor | None]
+    live: list[Tensor | None]
+    rows: list[Tensor | None]
+    triples: Tensor | None = None
+    real: Tensor | None = None
 
 
 def measured_triples(measurement: Tensor, mask: Tensor | None) -> Tensor:
     """The measured blocks of a whole run as (t, b, k) triples, sorted by t, then b,
-    then k: where :func:`measured_blocks` is true (host reads for the ``nonzero`` and the
-    finiteness test; for the schedule before the time loop).
-
-    With a mask, only the masked blocks' entries are tested for finiteness: a run's
-    z ``(B, T, K, m)`` is mostly unmeasured blocks, and one pass over all of it costs
-    more than the rest of the schedule.
+    then k: where :func:`measured_blocks` is true (the triples of :func:`measured_rows`).
 
     Args: measurement ``(B, T, K, m)``, mask ``(B, T, K)`` or None.
     Returns: long ``(P, 3)``.
     """
-    if mask is None:
-        return torch.nonzero(torch.isfinite(measurement).all(-1).transpose(0, 1))
-    triples = torch.nonzero(mask.transpose(0, 1))
+    return measured_rows(measurement, mask)[0]
+
+
+def measured_rows(measurement: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The measured blocks of a whole run, :func:`measured_triples`, with their z.
+
+    Host reads for the ``nonzero`` and the finiteness test; for the schedule before the
+    time loop. With a mask, only the masked blocks' entries are tested for finiteness: a
+    run's z ``(B, T, K, m)`` is mostly unmeasured blocks, and one pass over all of it
+    costs more than the rest of the schedule.
+
+    Args: measurement ``(B, T, K, m)``, mask ``(B, T, K)`` or None.
+    Returns: ``(triples, z)``: long ``(P, 3)``, (t, b, k) sorted by t, then b, then k,
+    and their measurements ``(P, m)``.
+    """
+    measured = torch.isfinite(measurement).all(-1) if mask is None else mask
+    # nonzero of a (T, B, K) transposed view reads it in (T, B, K) order, strided: a
+    # contiguous copy first is faster (half the time at B = 4096, T = 100, K = 60).
+    triples = torch.nonzero(measured.transpose(0, 1).contiguous())
     t, b, k = triples.unbind(-1)
     if measurement.is_contiguous():
         # One flat row index: cheaper than indexing with three index tensors.
@@ -437,8 +510,10 @@ def measured_triples(measurement: Tensor, mask: Tensor | None) -> Tensor:
         entries = measurement.view(-1, m).index_select(0, (b * steps + t) * blocks + k)
     else:
         entries = measurement[b, t, k]
+    if mask is None:
+        return triples, entries
     finite = torch.isfinite(entries).all(-1)
-    return triples if bool(finite.all()) else triples[finite]
+    return (triples, entries) if bool(finite.all()) else (triples[finite], entries[finite])
 
 
 def measured_blocks(measurement: Tensor, mask: Tensor | None) -> Tensor:
@@ -757,12 +832,17 @@ def _unpack_blocks(
     return out.index_put(tuple(blocks.unbind(-1)), rows[:, 0], accumulate=padded)
 
 
-def _no_update(mean: Tensor, cov: Tensor, measurement: Tensor, with_cov: bool) -> UpdateResult:
+def _no_update(
+    mean: Tensor, cov: Tensor, measurement: Tensor, with_cov: bool, by_row: bool = False
+) -> UpdateResult:
+    """The result of an update without measured blocks; its per-block outputs are zeros
+    ``(B, K, …)``, or with ``by_row`` no rows ``(0, 1, …)``."""
     batch, k, m = measurement.shape
     zeros = mean.new_zeros(batch)
-    innov = mean.new_zeros(batch, k, m)
-    innov_cov = mean.new_zeros(batch, k, m, m) if with_cov else None
-    used = torch.zeros(batch, k, dtype=torch.bool, device=mean.device)
+    rows, k = (0, 1) if by_row else (batch, k)
+    innov = mean.new_zeros(rows, k, m)
+    innov_cov = mean.new_zeros(rows, k, m, m) if with_cov else None
+    used = torch.zeros(rows, k, dtype=torch.bool, device=mean.device)
     return UpdateResult(mean, cov, zeros, zeros, zeros, innov, innov_cov, used, used)
 
 
@@ -1001,6 +1081,8 @@ class ExtendedKalmanFilter(nn.Module):
         kept: tuple[int, ...],
         blocks: tuple[Tensor | None, ...],
         lives: tuple[Tensor | None, ...],
+        rows: tuple[Tensor | None, ...],
+        by_row: tuple[bool, ...],
         return_innovations: bool,
         update_form: str,
         checked: bool,
@@ -1009,51 +1091,61 @@ class ExtendedKalmanFilter(nn.Module):
         (so that ``torch.compile`` captures it whole when ``checked`` is False).
 
         Args: x ``(B, n)``, P ``(B, d, d)``, u_t ``(B, du)``, per sensor of ``order``
-        z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)``, K'_t, and the
+        z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)``, K'_t, the
         packed update's (sample, block) pairs ``(N_t, 2)`` with their live flags
-        ``(N_t,)`` (None: padded, see :func:`update`); Q ``(d, d)``.
+        ``(N_t,)`` and measurements ``(N_t, m)`` (None: padded, see :func:`update`) and
+        whether its per-block outputs are returned by row; Q ``(d, d)``.
 
         Returns:
-            ``(x⁺, P⁺, log p(y_t), NIS, count, *used, *gated, *innovations, *S)``.
+            ``(x⁺, P⁺, log p(y_t), NIS, count, *per_block, *by_rows)``: per sensor, in
+            ``order``, its used mask, its gated mask (gated sensors), its innovations and
+            S (``return_innovations``), as ``(B, K, …)`` in ``per_block`` or, for the
+            sensors returned by row, as rows ``(N_t, 1, …)`` in ``by_rows``.
         """
         mean, cov = predict(mean, cov, self.motion, process_cov, control, dt)
         ll = control.new_zeros(control.shape[0])
         nis = torch.zeros_like(ll)
         count = torch.zeros_like(ll)
         gates = self.active_gates()
-        used, gated, innovations, innov_covs = [], [], [], []
-        for name, z, mask, chol, num_kept, pairs, live in zip(
-            order, measurements, masks, chols, kept, blocks, lives
+        per_block, by_rows = [], []
+        for name, z, mask, chol, num_kept, pairs, live, z_rows, rowwise in zip(
+            order, measurements, masks, chols, kept, blocks, lives, rows, by_row
         ):
-            try:
-                res = update(
-                    mean,
-                    cov,
-                    self.sensors[name],
-                    chol,
-                    z,
-                    mask,
-                    return_innovation_cov=return_innovations,
-                    form=update_form,
-                    gate_threshold=gates.get(name),
-                    gate_mode=self.gate_modes.get(name, "reject"),
-                    gate_statistic=self.gate_statistics.get(name, "predicted"),
-                    num_kept=num_kept,
-                    blocks=pairs,
-                    live=live,
-                    checked=checked,
-                )
-            except FilterDivergenceError as err:
-                raise err.at(sensor=name) from None
+            if rowwise and pairs is None:
+                # A skipped step (nothing measured) of a sensor returned by row: no rows.
+                res = _no_update(mean, cov, z, return_innovations, by_row=True)
+            else:
+                try:
+                    res = update(
+                        mean,
+                        cov,
+                        self.sensors[name],
+                        chol,
+                        z,
+                        mask,
+                        return_innovation_cov=return_innovations,
+                        form=update_form,
+                        gate_threshold=gates.get(name),
+                        gate_mode=self.gate_modes.get(name, "reject"),
+                        gate_statistic=self.gate_statistics.get(name, "predicted"),
+                        num_kept=num_kept,
+                        blocks=pairs,
+                        live=live,
+                        block_measurements=z_rows,
+                        by_row=rowwise,
+                        checked=checked,
+                    )
+                except FilterDivergenceError as err:
+                    raise err.at(sensor=name) from None
             mean, cov = res.mean, res.cov
             ll, nis, count = ll + res.log_likelihood, nis + res.nis, count + res.count
-            used.append(res.used)
+            outs = by_rows if rowwise else per_block
+            outs.append(res.used)
             if name in gates:
-                gated.append(res.gated)
+                outs.append(res.gated)
             if return_innovations:
-                innovations.append(res.innovation)
-                innov_covs.append(res.innovation_cov)
-        return (mean, cov, ll, nis, count, *used, *gated, *innovations, *innov_covs)
+                outs += [res.innovation, res.innovation_cov]
+        return (mean, cov, ll, nis, count, *per_block, *by_rows)
 
     def _generic_jacobians(self) -> list[str]:
         """The models (by their module path) that use the base classes' ``torch.func``
@@ -1199,8 +1291,8 @@ class ExtendedKalmanFilter(nn.Module):
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
         order = tuple(name for name in self.sensors if name in measurements)
-        kept, packed = self.update_schedule(measurements, masks, order, update_form)
-        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, kept, packed)
+        schedules = self.update_schedule(measurements, masks, order, update_form)
+        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, schedules)
         result = self._unroll(*args, return_innovations, update_form, checked=False)
         if not bool(torch.isfinite(result.log_likelihood).all()):
             # A factorisation failed (or a model returned inf/NaN) somewhere: redo the run
@@ -1215,9 +1307,9 @@ class ExtendedKalmanFilter(nn.Module):
         masks: Mapping[str, Tensor],
         order: tuple[str, ...],
         update_form: str = "auto",
-    ) -> tuple[dict[str, list[int]], dict[str, list[tuple[Tensor | None, Tensor | None]]]]:
+    ) -> dict[str, SensorSchedule]:
         """How each sensor's update runs at each step, decided from the masks once,
-        before the time loop (a few host reads per sensor, :func:`measured_triples`,
+        before the time loop (a few host reads per sensor, :func:`measured_rows`,
         instead of reads at every step).
 
         Args:
@@ -1227,32 +1319,47 @@ class ExtendedKalmanFilter(nn.Module):
             update_form: as :meth:`forward`.
 
         Returns:
-            ``(kept, packed)``: per sensor and step, K'_t = the most blocks any sample
-            measures (0 skips the update; with ``compile_step`` the run's most, one fixed
-            shape) and :func:`packed_blocks` — the information form's steps of a sensor
+            sensor → :class:`SensorSchedule`. The information form's steps of a sensor
             with several blocks run packed (one row per measured block, not B·K'), the
             covariance form's stay padded (it stacks each sample's blocks).
         """
-        kept, packed = {}, {}
+        schedules = {}
         for name in order:
             z = measurements[name]
             batch, steps = z.shape[:2]
-            triples = measured_triples(z, masks.get(name))
+            triples, entries = measured_rows(z, masks.get(name))
             per_sample = torch.bincount(
                 triples[:, 0] * batch + triples[:, 1], minlength=steps * batch
             )
-            kept[name] = per_sample.view(steps, batch).amax(1).tolist()
-            if self.compile_step and max(kept[name]) > 0:
+            kept = per_sample.view(steps, batch).amax(1).tolist()
+            if self.compile_step and max(kept) > 0:
                 # One fixed size: a compiled step is built once per distinct shape.
-                kept[name] = [max(kept[name]) if k else 0 for k in kept[name]]
+                kept = [max(kept) if k else 0 for k in kept]
             pack = [
                 z.shape[2] > 1
                 and k > 0
                 and not _covariance_form_chosen(update_form, k, z.shape[3], self.tangent_dim)
-                for k in kept[name]
+                for k in kept
             ]
-            packed[name] = _packed_from_pairs(triples, pack, self.compile_step)
-        return kept, packed
+            # A z that needs a gradient is read by the steps themselves (an input of the
+            # checkpointed unroll's chunks), not gathered here.
+            gathered = None if z.requires_grad else entries
+            blocks, live, rows = zip(*_packed_steps(triples, gathered, pack, self.compile_step))
+            schedule = SensorSchedule(list(kept), list(blocks), list(live), list(rows))
+            if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
+                schedule.triples = triples
+                if any(flags is not None for flags in live):
+                    schedule.real = torch.cat(
+                        [
+                            torch.ones(len(pairs), dtype=torch.bool, device=pairs.device)
+                            if flags is None
+                            else flags
+                            for pairs, flags in zip(blocks, live)
+                            if pairs is not None
+                        ]
+                    )
+            schedules[name] = schedule
+        return schedules
 
     def _unroll(
         self,
@@ -1263,8 +1370,7 @@ class ExtendedKalmanFilter(nn.Module):
         initial_cov: Tensor,
         dt: float,
         order: tuple[str, ...],
-        kept: Mapping[str, list[int]],
-        packed: Mapping[str, list[tuple[Tensor | None, Tensor | None]]],
+        schedules: Mapping[str, SensorSchedule],
         return_innovations: bool,
         update_form: str,
         checked: bool,
@@ -1274,10 +1380,10 @@ class ExtendedKalmanFilter(nn.Module):
         ``checked=True`` checks every factorisation (and always runs uncompiled)."""
         process_cov = self.process_noise.matrix()
         chols = tuple(self.measurement_noise[name].cholesky() for name in order)
-        gated_names = [name for name in order if name in self.active_gates()]
-        saved = order if return_innovations else ()
+        gates = self.active_gates()
         step_fn = self._step if checked or not self.compile_step else self._compiled_step()
-
+        by_row = tuple(schedules[name].triples is not None for name in order)
+        plan = [schedules[name] for name in order]
         num_sensors = len(order)
 
         def step(
@@ -1296,15 +1402,19 @@ class ExtendedKalmanFilter(nn.Module):
                 chol_rs,
                 dt,
                 order,
-                tuple(kept[name][t] for name in order),
-                tuple(packed[name][t][0] for name in order),
-                tuple(packed[name][t][1] for name in order),
+                tuple(s.kept[t] for s in plan),
+                tuple(s.blocks[t] for s in plan),
+                tuple(s.live[t] for s in plan),
+                tuple(s.rows[t] for s in plan),
+                by_row,
                 return_innovations,
                 update_form,
                 checked,
             )
             return out[:2], out
 
+        per_sensor = 1 + 2 * return_innovations
+        num_rows = sum(per_sensor + (name in gates) for name, r in zip(order, by_row) if r)
         _, outs = scan(
             step,
             (initial_mean, initial_cov),
@@ -1312,19 +1422,39 @@ class ExtendedKalmanFilter(nn.Module):
             self.checkpoint_every,
             inputs=(process_cov, controls, *chols, *(measurements[name] for name in order)),
             leaves=(*self.parameters(), *self.buffers()),
+            num_rows=num_rows,
         )
         mean, cov, ll, nis, count, *rest = outs
-        used, rest = rest[: len(order)], rest[len(order) :]
-        gated, rest = rest[: len(gated_names)], rest[len(gated_names) :]
-        innovations, innov_covs = rest[: len(saved)], rest[len(saved) :]
-        return FilterResult(
-            mean=mean,
-            cov=cov,
-            log_likelihood=ll,
-            nis=nis,
-            count=count,
-            innovations=dict(zip(saved, innovations)),
-            innovation_covs=dict(zip(saved, innov_covs)),
-            masks=dict(zip(order, used)),
-            gated=dict(zip(gated_names, gated)),
-        )
+        per_block = iter(rest[: len(rest) - num_rows])
+        rows = iter(rest[len(rest) - num_rows :])
+        result = FilterResult(mean=mean, cov=cov, log_likelihood=ll, nis=nis, count=count)
+        for name, rowwise in zip(order, by_row):
+            kinds = [result.masks] + ([result.gated] if name in gates else [])
+            if return_innovations:
+                kinds += [result.innovations, result.innovation_covs]
+            for into in kinds:
+                value = next(rows if rowwise else per_block)
+                into[name] = (
+                    scatter_rows(value, schedules[name], measurements[name].shape[:3])
+                    if rowwise
+                    else value
+                )
+        return result
+
+
+def scatter_rows(rows: Tensor, schedule: SensorSchedule, shape: torch.Size) -> Tensor:
+    """A run's per-block outputs returned by row (:class:`SensorSchedule`'s
+    ``triples``), into zeros at their blocks.
+
+    Args:
+        rows: the steps' rows, concatenated over t ``(Σ_t N_t, 1, *E)``.
+        schedule: the sensor's schedule (its ``triples`` and ``real``).
+        shape: ``(B, T, K)``.
+
+    Returns:
+        ``(B, T, K, *E)``: out[b, t, k] = the row of block (t, b, k); 0 where unmeasured.
+    """
+    rows = rows[:, 0] if schedule.real is None else rows[schedule.real, 0]
+    out = rows.new_zeros(tuple(shape) + rows.shape[1:])
+    t, b, k = schedule.triples.unbind(-1)
+    return out.index_put((b, t, k), rows)

@@ -34,8 +34,15 @@ Step = Callable[
 
 
 def _run(
-    step: Step, carry: tuple[Tensor, ...], inputs: tuple[Tensor, ...], start: int, stop: int
-) -> tuple[tuple[Tensor, ...], list[tuple[Tensor, ...]]]:
+    step: Step,
+    carry: tuple[Tensor, ...],
+    inputs: tuple[Tensor, ...],
+    start: int,
+    stop: int,
+    num_rows: int,
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+    """Steps start..stop−1; returns the carry and the outputs, stacked along dimension 1
+    (the last ``num_rows`` concatenated along dimension 0)."""
     outputs = []
     for t in range(start, stop):
         try:
@@ -43,7 +50,12 @@ def _run(
         except FilterDivergenceError as err:
             raise err.at(step=t) from None
         outputs.append(out)
-    return carry, outputs
+    per_output = list(zip(*outputs))
+    stacked = len(per_output) - num_rows
+    return carry, (
+        *(torch.stack(o, 1) for o in per_output[:stacked]),
+        *(torch.cat(o, 0) for o in per_output[stacked:]),
+    )
 
 
 class _Checkpointed(torch.autograd.Function):
@@ -91,6 +103,7 @@ def scan(
     checkpoint_every: int | None = None,
     inputs: Sequence[Tensor] = (),
     leaves: Sequence[Tensor] = (),
+    num_rows: int = 0,
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """Run ``step`` for t = 0..T−1 and stack its per-step outputs along dimension 1.
 
@@ -108,16 +121,19 @@ def scan(
             itself (the models' parameters and buffers) and that may need gradients;
             a tensor that is neither carry, input nor leaf gets no gradient through a
             checkpointed chunk.
+        num_rows: the last ``num_rows`` outputs are rows ``(N_t, ...)`` whose number
+            varies from step to step: they are concatenated over t to ``(Σ_t N_t, ...)``
+            instead of stacked.
 
     Returns:
-        ``(final carry, outputs)`` with each output stacked to ``(B, T, ...)``.
+        ``(final carry, outputs)`` with each output stacked to ``(B, T, ...)`` (rows
+        concatenated).
     """
     if checkpoint_every is not None and int(checkpoint_every) < 1:
         raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
     carry, inputs = tuple(carry), tuple(inputs)
     if checkpoint_every is None or not torch.is_grad_enabled():
-        carry, outputs = _run(step, carry, inputs, 0, num_steps)
-        return carry, tuple(torch.stack(o, 1) for o in zip(*outputs))
+        return _run(step, carry, inputs, 0, num_steps, num_rows)
     leaves = tuple(p for p in leaves if p.requires_grad)
     num_carry = len(carry)
     chunks = []
@@ -126,11 +142,15 @@ def scan(
 
         def chunk(*state: Tensor, start: int = start, stop: int = stop) -> tuple[Tensor, ...]:
             own, given = state[:num_carry], state[num_carry:]
-            new, outputs = _run(step, own, given, start, stop)
-            return (*new, *(torch.stack(o, 1) for o in zip(*outputs)))
+            new, outputs = _run(step, own, given, start, stop, num_rows)
+            return (*new, *outputs)
 
         sizes = (num_carry, len(inputs))
         result = _Checkpointed.apply(chunk, sizes, *carry, *inputs, *leaves)
         carry, stacked = tuple(result[:num_carry]), result[num_carry:]
         chunks.append(stacked)
-    return carry, tuple(torch.cat(parts, 1) for parts in zip(*chunks))
+    per_output = list(zip(*chunks))
+    stacked = len(per_output) - num_rows
+    return carry, tuple(
+        torch.cat(parts, 1 if i < stacked else 0) for i, parts in enumerate(per_output)
+    )
