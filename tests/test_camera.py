@@ -152,3 +152,17 @@ def test_bad_camera_arguments():
         PinholeDepthCamera(torch.zeros(4, 3), intr, 2 * torch.eye(4))
     with pytest.raises(ValueError, match="depth_range"):
         PinholeDepthCamera(torch.zeros(4, 3), intr, torch.eye(4), depth_range=(1.0, 0.5))
+
+
+def test_a_scalar_skew_offset_of_an_older_file_loads():
+    """The skew offset is a 1-vector (a compiled step reads no 0-d tensor); a state dict
+    written when it was a scalar still loads, to the same skew s = s₀ + 100 px · offset."""
+    args = (520.0, 510.0, 318.0, 242.0, 2.0)
+    written = PinholeIntrinsics(*args, learn_skew=True).state_dict()
+    written["skew_offset"] = torch.tensor(0.25, dtype=written["skew_offset"].dtype)
+    loaded = PinholeIntrinsics(*args, learn_skew=True)
+    loaded.load_state_dict(written)
+    assert loaded.skew_offset.shape == (1,)
+    assert loaded.values()[4].item() == pytest.approx(2.0 + 100.0 * 0.25, rel=1e-15)
+    with pytest.raises(RuntimeError, match="size mismatch for skew_offset"):
+        loaded.load_state_dict({**written, "skew_offset": torch.zeros(2)})

@@ -22,12 +22,18 @@ NAMES = sorted(SCENARIOS())
 # are the translation of the sensor's mount. An offset (o_x, o_y) is the mount's x, y; its
 # z must get no gradient (a planar range / bearing does not see it).
 MOUNT = "mount.translation"
+# The camera's skew offset is a 1-vector since the files were written as a scalar (a
+# compiled step reads no 0-d tensor): its one entry is compared with their scalar.
+SKEW = "intrinsics.skew_offset"
 
 
 def with_golden_names(out: dict[str, torch.Tensor], golden: set[str]) -> dict[str, torch.Tensor]:
-    """``out`` with the golden files' parameter names (see MOUNT)."""
+    """``out`` with the golden files' parameter names and shapes (see MOUNT, SKEW)."""
     result = {}
     for key, value in out.items():
+        if key.endswith(SKEW):
+            assert value.shape == (1,), key
+            value = value[0]
         prefix = key.removesuffix(MOUNT)
         if prefix != key and f"{prefix}sensor_offset" in golden:
             assert value[2] == 0, f"{key}: the offset's z got a gradient"

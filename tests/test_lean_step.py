@@ -4,12 +4,14 @@
 import pytest
 import torch
 import torch._dynamo
-from helpers import camera_data, camera_filter, run_camera
+import yaml
+from helpers import CONFIG_DIR, camera_data, camera_filter, run_camera
 from torch.profiler import ProfilerActivity, profile
 
 import torchekf.filter as filter_module
 from torchekf.filter import ExtendedKalmanFilter, measured_blocks, temporarily
 from torchekf.fisher import nll_hessian
+from torchekf.spec import build_filter
 
 # The ops by which a tensor value reaches Python (a host synchronisation on a GPU).
 HOST_READS = ("aten::_local_scalar_dense", "aten::item", "aten::is_nonzero")
@@ -174,3 +176,30 @@ def test_one_sequence_compiles_and_equals_the_eager_run():
     for eager, compiled in pairs:
         assert float((eager - compiled).abs().max()) <= 1e-12 * max(1.0, float(eager.abs().max()))
     assert torch.equal(results[0].masks["camera"], results[1].masks["camera"])
+
+
+def compiled_configs() -> list[str]:
+    """The shipped configs that compile their filter's step."""
+    names = []
+    for path in sorted(CONFIG_DIR.glob("*.yaml")):
+        spec = yaml.safe_load(path.read_text())
+        model = spec.get("model", {})
+        if model.get("compile_training") or model.get("filter", {}).get("compile_step"):
+            names.append(path.name)
+    return names
+
+
+@pytest.mark.parametrize("config", compiled_configs())
+def test_a_compiled_config_holds_no_zero_dim_buffer(config):
+    """torch.compile restarts its analysis of a compiled step once for every 0-d float64
+    plain tensor that the step reads (dynamo gives its value a symbolic float that the
+    graph never uses, and the restart specialises it; an ``nn.Parameter`` is not wrapped
+    so): ≈ 12 s of a cold compile of the default scenario's training step. No filter of
+    a config that compiles its step holds one among its buffers (the camera's skew
+    offset is a 1-vector for this)."""
+    assert "diffdrive_camera.yaml" in compiled_configs()
+    spec = yaml.safe_load((CONFIG_DIR / config).read_text())
+    ekf = build_filter(spec["model"]["filter"], base_dir=CONFIG_DIR, dtype=torch.float64)
+    buffers = list(ekf.named_buffers())
+    assert any(name.endswith("skew_offset") for name, _ in buffers)
+    assert [name for name, t in buffers if t.dim() == 0] == []

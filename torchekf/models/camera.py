@@ -84,14 +84,25 @@ class PinholeIntrinsics(nn.Module):
         self.register_buffer("nominal", torch.tensor([fx, fy, cx, cy, skew], dtype=dtype))
         register_value(self, "focal_scale", torch.zeros(2, dtype=dtype), self.learnable)
         register_value(self, "center_offset", torch.zeros(2, dtype=dtype), self.learnable)
-        register_value(self, "skew_offset", torch.zeros((), dtype=dtype), self.learn_skew)
+        # A 1-vector, not a scalar: torch.compile restarts its analysis of a compiled
+        # step once for every 0-d float64 tensor the step reads (a cold compile of the
+        # default scenario's training step: 58 s instead of 72 s without that restart).
+        register_value(self, "skew_offset", torch.zeros(1, dtype=dtype), self.learn_skew)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # Files and checkpoints written before the skew offset became a 1-vector hold it
+        # as a scalar.
+        key = prefix + "skew_offset"
+        if key in state_dict and state_dict[key].dim() == 0:
+            state_dict[key] = state_dict[key].reshape(1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def values(self) -> Tensor:
         """(f_x, f_y, c_x, c_y, s), shape ``(5,)``."""
         f = Affine(self.nominal[:2], self.nominal[:2])(self.focal_scale)
         c = Affine(self.nominal[2:4], self.principal_point_scale)(self.center_offset)
         s = Affine(self.nominal[4], self.principal_point_scale)(self.skew_offset)
-        return torch.cat((f, c, s[None]))
+        return torch.cat((f, c, s))
 
     def matrix(self) -> Tensor:
         """K, shape ``(3, 3)``."""
