@@ -79,6 +79,7 @@ __all__ = [
     "measured_triples",
     "measured_rows",
     "SensorSchedule",
+    "scatter_rows",
     "GATE_MODES",
     "GATE_STATISTICS",
 ]
