@@ -6,8 +6,10 @@ forward+backward, forward+backward with the checkpointed unroll (``checkpoint_ev
 = c, default 20 ≈ √T; with and without ``return_freed_memory``), and forward and
 forward+backward in float32. A last row trains one long sequence batch (B = 64, T = 10 000,
 checkpointed every 100 steps). Each (B, T, mode) runs in a fresh subprocess so that its
-peak memory is its own. Prints a table and, with --write, stores it in
-benchmarks/RESULTS.md together with machine information.
+peak memory is its own. Rows minutes apart see this machine at different speeds, so the
+time ratio of the checkpointed to the plain step at the largest B is also measured in one
+process, the two alternating (best of 3 each). Prints a table and, with --write, stores
+it in benchmarks/RESULTS.md together with machine information.
 
     python benchmarks/bench_filter.py [--batches 1 256 4096] [--steps 200]
         [--checkpoint-every 20] [--long 64 10000 100] [--write]
@@ -45,21 +47,19 @@ MODES = {
 }
 
 
-def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) -> dict:
+def scenario(batch: int, steps: int, every: int | None):
+    """The camera filter (checkpointed every ``every`` steps, None: plain) and the
+    arguments of its forward on ``batch`` simulated sequences of ``steps`` steps, in
+    torch's default dtype."""
     import torch
 
     from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
     from torchekf.filter import ExtendedKalmanFilter
-    from torchekf.memory import return_freed_memory
     from torchekf.models import DifferentialDrive, PinholeDepthCamera, PinholeIntrinsics
     from torchekf.noise import DiagonalCovariance
     from torchekf.sim import simulate, smooth_controls
     from torchekf.spec import random_landmarks
 
-    checkpointed = mode.startswith("checkpointed")
-    if mode == "checkpointed":
-        return_freed_memory()  # as training does for a checkpointed unroll (torchekf.memory)
-    torch.set_default_dtype(torch.float32 if mode.endswith("float32") else torch.float64)
     cam = PinholeDepthCamera(
         random_landmarks(20, [-8.0, -8.0, 0.0], [8.0, 8.0, 2.0], seed=1),
         PinholeIntrinsics(525.0, 520.0, 320.0, 240.0),
@@ -71,7 +71,7 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
         DiagonalCovariance([0.02, 0.02, 0.01]),
         {"camera": cam},
         {"camera": DiagonalCovariance([1.5, 1.5, 0.05])},
-        checkpoint_every=every if checkpointed else None,
+        checkpoint_every=every,
     )
     gen = torch.Generator().manual_seed(0)
     controls = smooth_controls(batch, steps, 0.1, [1.0, 0.2], [0.3, 0.3], generator=gen)
@@ -85,15 +85,33 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
         0.1,
         {"camera": data["mask_camera"]},
     )
+    return ekf, args, data
+
+
+def training_step(ekf, args, batch: int, steps: int) -> None:
+    """One forward+backward of the mean negative log-likelihood."""
+    ekf.zero_grad()
+    result = ekf(*args, return_innovations=False)
+    (-result.log_likelihood.sum() / (batch * steps)).backward()
+
+
+def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) -> dict:
+    import torch
+
+    from torchekf.memory import return_freed_memory
+
+    checkpointed = mode.startswith("checkpointed")
+    if mode == "checkpointed":
+        return_freed_memory()  # as training does for a checkpointed unroll (torchekf.memory)
+    torch.set_default_dtype(torch.float32 if mode.endswith("float32") else torch.float64)
+    ekf, args, data = scenario(batch, steps, every if checkpointed else None)
 
     def once() -> None:
         if mode in ("forward", "forward-float32"):
             with torch.no_grad():
                 ekf(*args, return_innovations=False)
         else:
-            ekf.zero_grad()
-            result = ekf(*args, return_innovations=False)
-            (-result.log_likelihood.sum() / (batch * steps)).backward()
+            training_step(ekf, args, batch, steps)
 
     once()  # warm-up
     base = rss_mib()
@@ -116,6 +134,26 @@ def measure(batch: int, steps: int, mode: str, repeats: int, every: int | None) 
         "visible_per_step": float(data["mask_camera"].sum(-1).float().mean()),
         "threads": torch.get_num_threads(),
     }
+
+
+def measure_alternating(batch: int, steps: int, every: int, repeats: int) -> dict:
+    """Best times of the plain and the checkpointed training step, run alternately in one
+    process after a warm-up of each (glibc's heap kept for both: no
+    ``return_freed_memory``, which would slow the plain step too)."""
+    import torch
+
+    torch.set_default_dtype(torch.float64)
+    ekf, args, _ = scenario(batch, steps, None)
+    times: dict[int | None, list[float]] = {None: [], every: []}
+    for round_ in range(repeats + 1):
+        for chunk in times:
+            ekf.checkpoint_every = chunk
+            start = time.perf_counter()
+            training_step(ekf, args, batch, steps)
+            if round_:  # round 0 is the warm-up
+                times[chunk].append(time.perf_counter() - start)
+    plain, checkpointed = min(times[None]), min(times[every])
+    return {"plain": plain, "checkpointed": checkpointed, "ratio": checkpointed / plain}
 
 
 def machine_info() -> dict:
@@ -166,6 +204,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.worker:
         batch, steps, mode = int(args.worker[0]), int(args.worker[1]), args.worker[2]
+        if mode == "alternating":
+            row = measure_alternating(batch, steps, args.checkpoint_every, args.repeats)
+            print(json.dumps(row))
+            return
         repeats = args.repeats if batch * steps < 4096 * 200 else 1
         print(json.dumps(measure(batch, steps, mode, repeats, args.checkpoint_every)))
         return
@@ -175,6 +217,21 @@ def main() -> None:
             rows.append(run_worker(batch, args.steps, mode, args.repeats, args.checkpoint_every))
     long_batch, long_steps, long_every = args.long
     rows.append(run_worker(long_batch, long_steps, "checkpointed", 1, long_every))
+    largest = max(args.batches)
+    command = [sys.executable, __file__, "--worker", str(largest), str(args.steps)]
+    command += ["alternating", "--repeats", str(args.repeats)]
+    command += ["--checkpoint-every", str(args.checkpoint_every)]
+    out = subprocess.run(command, capture_output=True, text=True, check=True)
+    pair = json.loads(out.stdout.strip().splitlines()[-1])
+    print(
+        f"B={largest:5d} T={args.steps:5d} alternating: plain {pair['plain']:.3f} s, "
+        f"checkpointed {pair['checkpointed']:.3f} s, ratio {pair['ratio']:.2f}",
+        flush=True,
+    )
+    plain_row, ckpt_row = (
+        next(r for r in rows if r["batch"] == largest and r["mode"] == MODES[m])
+        for m in ("forward+backward", "checkpointed")
+    )
     info = machine_info()
     lines = [
         "# Benchmark results",
@@ -203,6 +260,14 @@ def main() -> None:
         )
     lines.append("")
     lines.append(f"Mean landmarks in view per step: {rows[0]['visible_per_step']:.2f}.")
+    lines.append("")
+    lines.append(
+        f"Checkpointed (c = {args.checkpoint_every}) / plain training step at B = {largest}, "
+        f"T = {args.steps}, the two alternating in one process (best of {args.repeats} each, "
+        f"glibc's heap kept): {pair['checkpointed']:.3f} s / {pair['plain']:.3f} s = "
+        f"**{pair['ratio']:.2f} ×** (the rows above, minutes apart: "
+        f"{ckpt_row['seconds'] / plain_row['seconds']:.2f} ×)."
+    )
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:
