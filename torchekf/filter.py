@@ -1349,16 +1349,9 @@ class ExtendedKalmanFilter(nn.Module):
             schedule = SensorSchedule(list(kept), list(blocks), list(live), list(rows))
             if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
                 schedule.triples = triples
-                if any(flags is not None for flags in live):
-                    schedule.real = torch.cat(
-                        [
-                            torch.ones(len(pairs), dtype=torch.bool, device=pairs.device)
-                            if flags is None
-                            else flags
-                            for pairs, flags in zip(blocks, live)
-                            if pairs is not None
-                        ]
-                    )
+                if self.compile_step:
+                    # Only compile_step pads, and then every packed step has live flags.
+                    schedule.real = torch.cat([flags for flags in live if flags is not None])
             schedules[name] = schedule
         return schedules
 
