@@ -339,18 +339,25 @@ def reset_peak_rss() -> bool:
     return True
 
 
-def best_time(run: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """``(best wall time of repeats calls of run, wall time of the warm-up call before
-    them)``; the warm-up of a compiled filter includes its compilation."""
-    start = time.perf_counter()
-    run()
-    warm_up = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
+def alternating_best_times(
+    runs: tuple[Callable[[], object], Callable[[], object]], repeats: int
+) -> tuple[tuple[float, float], float]:
+    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call)``: a
+    warm-up call of each, then ``repeats`` rounds that call run 0 and run 1 in turn, so
+    that both bests come from the same minutes of a machine whose speed drifts (the
+    warm-up of a compiled filter includes its compilation)."""
+    warm_up = 0.0
+    for i, run in enumerate(runs):
         start = time.perf_counter()
         run()
-        times.append(time.perf_counter() - start)
-    return min(times), warm_up
+        warm_up = warm_up if i else time.perf_counter() - start
+    best = [math.inf, math.inf]
+    for _ in range(repeats):
+        for i, run in enumerate(runs):
+            start = time.perf_counter()
+            run()
+            best[i] = min(best[i], time.perf_counter() - start)
+    return (best[0], best[1]), warm_up
 
 
 def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int) -> dict:
@@ -370,9 +377,10 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
 
     reset = reset_peak_rss()
     before = rss_mib()
-    seconds, warm_up = best_time(torchekf_once, repeats)
+    (seconds, fp_seconds), warm_up = alternating_best_times(
+        (torchekf_once, lambda: filterpy_batch(scenario, data, filterpy_count)), repeats
+    )
     peak = peak_rss_mib()
-    fp_seconds, _ = best_time(lambda: filterpy_batch(scenario, data, filterpy_count), repeats)
     return {
         "mode": mode,
         "batch": batch,
@@ -469,9 +477,11 @@ def report(
         "and it has no gradients, so its "
         "forward rate stands beside both modes. Rates are trajectory-steps/s (B·T / time); "
         "ratio = torchekf rate / filterpy rate (> 1: torchekf is faster). Best of 3 runs "
-        f"(1 at B·T ≥ {SINGLE_RUN_SIZE} or T ≥ {SINGLE_RUN_STEPS}) after a warm-up run. "
-        "RSS before: the worker process with the data built, before the warm-up; peak RSS: "
-        f"its peak while torchekf runs, data included, {memory}."
+        f"(1 at B·T ≥ {SINGLE_RUN_SIZE} or T ≥ {SINGLE_RUN_STEPS}) after a warm-up run, "
+        "torchekf's and filterpy's runs alternating (both bests from the same minutes of "
+        "a machine whose speed drifts). RSS before: the worker process with the data "
+        "built, before the warm-up; peak RSS: its peak while both run (filterpy's "
+        f"numpy arrays are small), data included, {memory}."
     )
     lines = [
         "# torchekf vs filterpy",

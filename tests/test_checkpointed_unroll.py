@@ -1,7 +1,10 @@
 """The checkpointed unroll of the EKF (``checkpoint_every``): identical values and
-gradients, a smaller autograd graph, the spec key round-trips, bad values are refused."""
+gradients, a smaller autograd graph, the spec key round-trips, bad values are refused;
+the time loop pauses Python's cyclic collector."""
 
 from __future__ import annotations
+
+import gc
 
 import pytest
 import torch
@@ -10,6 +13,7 @@ from helpers import CONFIG_DIR, camera_data, camera_filter, run_camera
 
 from torchekf.fisher import nll_hessian
 from torchekf.spec import ConfigError, build_filter, filter_spec
+from torchekf.unroll import scan
 
 
 def _outputs_and_grads(ekf, data, every):
@@ -130,3 +134,43 @@ def test_checkpoint_every_below_one_is_refused_by_the_filter():
             dict(ekf.measurement_noise),
             checkpoint_every=0,
         )
+
+
+def _recording_step(seen: list[tuple[bool, bool]], fail_at: int | None = None):
+    """A scalar step x → 2x that records (collector on, grad recording) at every call."""
+
+    def step(t, carry, inputs):
+        if t == fail_at:
+            raise RuntimeError("step failed")
+        seen.append((gc.isenabled(), torch.is_grad_enabled()))
+        (x,) = carry
+        return (2 * x,), (x,)
+
+    return step
+
+
+@pytest.mark.parametrize("every", [None, 2])
+def test_the_time_loop_pauses_the_cyclic_collector_and_restores_it(every):
+    """Every step — the forward's and a checkpointed chunk's recomputation in backward —
+    runs with Python's cyclic collector off; it is on again after the loop, off again if
+    it was off before, and on again when a step raises."""
+    seen: list[tuple[bool, bool]] = []
+    x = torch.ones(1, requires_grad=True)
+    assert gc.isenabled()
+    (final,), (xs,) = scan(_recording_step(seen), (x,), 5, every)
+    assert gc.isenabled()
+    (final + xs.sum()).backward()
+    assert gc.isenabled()
+    torch.testing.assert_close(x.grad, torch.tensor([32.0 + 31.0]))
+    recomputed = [grad for _, grad in seen if grad] if every else []
+    assert len(seen) == 5 + (5 if every else 0) and len(recomputed) == (5 if every else 0)
+    assert not any(on for on, _ in seen)
+    gc.disable()
+    try:
+        scan(_recording_step(seen), (x,), 3)
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError, match="step failed"):
+        scan(_recording_step(seen, fail_at=2), (x,), 4)
+    assert gc.isenabled()

@@ -387,3 +387,21 @@ def test_line_search_defaults_by_dtype(dtype, line_search, expected):
     opt = EKFLearner(filter=spec, dtype=dtype, optimizer=optimizer).configure_optimizers()
     assert isinstance(opt, torch.optim.LBFGS)
     assert opt.line_search_fn == expected
+
+
+def test_the_learners_backward_pass_pauses_the_cyclic_collector():
+    """Lightning calls the module's ``backward``: the gradient flows with Python's cyclic
+    collector off (the hook sees it) and the collector is on again after it."""
+    import gc
+
+    from training.module import EKFLearner
+
+    spec = yaml.safe_load((CONFIG_DIR / "linear_cv.yaml").read_text())["model"]["filter"]
+    learner = EKFLearner(filter=spec)
+    x = torch.ones(2, requires_grad=True)
+    seen = []
+    y = x * 3.0
+    y.register_hook(lambda grad: seen.append(gc.isenabled()))
+    learner.backward(y.sum())
+    assert seen == [False] and gc.isenabled()
+    torch.testing.assert_close(x.grad, torch.full((2,), 3.0))

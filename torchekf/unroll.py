@@ -19,18 +19,41 @@ derivatives (``create_graph=True`` raises): run those unrolls plainly.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import gc
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
 
 from torchekf.errors import FilterDivergenceError
 
-__all__ = ["scan"]
+__all__ = ["scan", "collector_paused"]
 
 Step = Callable[
     [int, tuple[Tensor, ...], tuple[Tensor, ...]], tuple[tuple[Tensor, ...], tuple[Tensor, ...]]
 ]
+
+
+@contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off within the block, on again after it (if it
+    was on).
+
+    A time loop allocates a few dozen short-lived Python objects per step (tensor
+    handles, tuples), which reference counting frees; but they count towards the
+    collector's thresholds, and its full passes traverse every object the process
+    holds — after a ``torch.compile``, half a million: 0.3 s each on 2 cores, a quarter
+    of a compiled B = 1 run's time (three full passes in 10 runs of 1000 steps). Any
+    reference cycles the block leaves are collected after it.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _run(
@@ -84,7 +107,7 @@ class _Checkpointed(torch.autograd.Function):
         # gradient stops at them (the outer graph carries it on); leaves are leaves.
         fresh = tuple(t.detach().requires_grad_(n) for t, n in zip(ctx.tensors[:cut], needs))
         wrt = [t for t, n in zip(fresh + ctx.tensors[cut:], needs) if n]
-        with torch.enable_grad():
+        with torch.enable_grad(), collector_paused():
             outputs = ctx.chunk(*fresh)
         pairs = [(o, g) for o, g in zip(outputs, grad_outputs) if g is not None and o.requires_grad]
         grads = [None] * len(wrt)
@@ -132,13 +155,28 @@ def scan(
     if checkpoint_every is not None and int(checkpoint_every) < 1:
         raise ValueError(f"checkpoint_every must be >= 1 or None, got {checkpoint_every!r}")
     carry, inputs = tuple(carry), tuple(inputs)
-    if checkpoint_every is None or not torch.is_grad_enabled():
-        return _run(step, carry, inputs, 0, num_steps, num_rows)
+    with collector_paused():
+        if checkpoint_every is None or not torch.is_grad_enabled():
+            return _run(step, carry, inputs, 0, num_steps, num_rows)
+        every = int(checkpoint_every)
+        return _checkpointed(step, carry, inputs, leaves, num_steps, every, num_rows)
+
+
+def _checkpointed(
+    step: Step,
+    carry: tuple[Tensor, ...],
+    inputs: tuple[Tensor, ...],
+    leaves: Sequence[Tensor],
+    num_steps: int,
+    checkpoint_every: int,
+    num_rows: int,
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+    """:func:`scan` in chunks of ``checkpoint_every`` steps, each a :class:`_Checkpointed`."""
     leaves = tuple(p for p in leaves if p.requires_grad)
     num_carry = len(carry)
     chunks = []
-    for start in range(0, num_steps, int(checkpoint_every)):
-        stop = min(start + int(checkpoint_every), num_steps)
+    for start in range(0, num_steps, checkpoint_every):
+        stop = min(start + checkpoint_every, num_steps)
 
         def chunk(*state: Tensor, start: int = start, stop: int = stop) -> tuple[Tensor, ...]:
             own, given = state[:num_carry], state[num_carry:]

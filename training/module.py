@@ -30,6 +30,7 @@ from torchekf.report import (
 )
 from torchekf.slam import EKFSLAM, slam_version
 from torchekf.spec import ConfigError, build_filter
+from torchekf.unroll import collector_paused
 
 __all__ = ["EKFLearner", "LOSSES"]
 
@@ -289,6 +290,13 @@ class EKFLearner(L.LightningModule):
             batch_size=batch["controls"].shape[0],
         )
         return loss
+
+    def backward(self, loss: torch.Tensor, *args: Any, **kwargs: Any) -> None:
+        # The backward pass through T steps runs T compiled (or many eager) backward
+        # functions from Python, as the forward's time loop does: the same reason to
+        # pause the cyclic collector (torchekf.unroll.collector_paused).
+        with collector_paused():
+            super().backward(loss, *args, **kwargs)
 
     def _loss_of_all_ranks(self, loss: torch.Tensor, count: int) -> torch.Tensor:
         """Several processes (DDP), each filtering its own shard of the training
