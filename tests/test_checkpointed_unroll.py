@@ -174,3 +174,22 @@ def test_the_time_loop_pauses_the_cyclic_collector_and_restores_it(every):
     with pytest.raises(RuntimeError, match="step failed"):
         scan(_recording_step(seen, fail_at=2), (x,), 4)
     assert gc.isenabled()
+
+
+def test_the_filter_builds_its_schedule_with_the_collector_paused(monkeypatch):
+    """The schedule's per-step tensors live through the run: the filter builds it with
+    the collector paused too (else they reach its oldest generation), and resumes it
+    after the run."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=2, steps=5)
+    seen = []
+    schedule = type(ekf).update_schedule
+
+    def recording(self, *args, **kwargs):
+        seen.append(gc.isenabled())
+        return schedule(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(ekf), "update_schedule", recording)
+    with torch.no_grad():
+        run_camera(ekf, data)
+    assert seen == [False] and gc.isenabled()

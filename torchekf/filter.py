@@ -58,7 +58,7 @@ from torchekf.errors import FilterDivergenceError
 from torchekf.models.base import MotionModel, ObservationModel, gather_blocks
 from torchekf.noise import Covariance
 from torchekf.small_linalg import matmul as mm
-from torchekf.unroll import scan
+from torchekf.unroll import collector_paused, scan
 
 __all__ = [
     "UpdateResult",
@@ -1292,9 +1292,13 @@ class ExtendedKalmanFilter(nn.Module):
         # The filter's sensor order, whatever the order of ``measurements``: sequential
         # updates of nonlinear sensors do not commute.
         order = tuple(name for name in self.sensors if name in measurements)
-        schedules = self.update_schedule(measurements, masks, order, update_form)
-        args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, schedules)
-        result = self._unroll(*args, return_innovations, update_form, checked=False)
+        # The schedule holds a few tensors per step until the run ends: with the collector
+        # running they would be promoted to its oldest generation, whose full passes
+        # they then trigger (collector_paused).
+        with collector_paused():
+            schedules = self.update_schedule(measurements, masks, order, update_form)
+            args = (controls, measurements, masks, initial_mean, initial_cov, dt, order, schedules)
+            result = self._unroll(*args, return_innovations, update_form, checked=False)
         if not bool(torch.isfinite(result.log_likelihood).all()):
             # A factorisation failed (or a model returned inf/NaN) somewhere: redo the run
             # on the checked path, which retries a failed Cholesky with jitter and raises
