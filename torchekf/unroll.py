@@ -15,6 +15,9 @@ w.r.t. exactly these and its carry. The recomputation runs in the backward pass,
 models must hold the same parameters then as in the forward pass (a
 ``torch.func.functional_call`` that has returned is not seen). A chunk has no second
 derivatives (``create_graph=True`` raises): run those unrolls plainly.
+
+The loop, and a chunk's recomputation, run with Python's cyclic garbage collector
+paused (:func:`collector_paused`).
 """
 
 from __future__ import annotations
