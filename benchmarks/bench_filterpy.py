@@ -346,18 +346,18 @@ def alternating_best_times(
     warm-up call of each, then ``repeats`` rounds that call run 0 and run 1 in turn, so
     that both bests come from the same minutes of a machine whose speed drifts (the
     warm-up of a compiled filter includes its compilation)."""
-    warm_up = 0.0
-    for i, run in enumerate(runs):
+    warm_ups = []
+    for run in runs:
         start = time.perf_counter()
         run()
-        warm_up = warm_up if i else time.perf_counter() - start
+        warm_ups.append(time.perf_counter() - start)
     best = [math.inf, math.inf]
     for _ in range(repeats):
         for i, run in enumerate(runs):
             start = time.perf_counter()
             run()
             best[i] = min(best[i], time.perf_counter() - start)
-    return (best[0], best[1]), warm_up
+    return (best[0], best[1]), warm_ups[0]
 
 
 def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int) -> dict:
