@@ -536,13 +536,13 @@ def user_filter(motion_out: int = 3, sensor_out: tuple[int, int] = (1, 1)):
     )
 
 
-def user_api(ekf):
+def user_api(ekf, batch: int = 2):
     return check_filter_inputs(
         ekf,
-        torch.zeros(2, 4, 2),
-        {"compass": torch.zeros(2, 4, 1, 1)},
-        torch.zeros(2, 3),
-        torch.eye(3).expand(2, 3, 3),
+        torch.zeros(batch, 4, 2),
+        {"compass": torch.zeros(batch, 4, 1, 1)},
+        torch.zeros(batch, 3),
+        torch.eye(3).expand(batch, 3, 3),
         dt=0.1,
     )
 
@@ -552,6 +552,10 @@ case("api-user-sensor-shape", ModelOutputError, "sensor 'compass'", "(B=2, K=1, 
 )
 case("api-user-motion-shape", ModelOutputError, "motion model", "(B=2, n=3)", "(2, 2)")(
     lambda t: user_api(user_filter(motion_out=2))
+)
+# The models' shapes are checked on the first two sequences: the message says so.
+case("api-user-sensor-shape-many", ModelOutputError, "(B=2, K=1, m=1)", "first 2 of 5 sequences")(
+    lambda t: user_api(user_filter(sensor_out=(1, 2)), batch=5)
 )
 
 # --- CLI: errors before work, no partial output -----------------------------------------

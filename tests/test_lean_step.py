@@ -178,6 +178,39 @@ def test_one_sequence_compiles_and_equals_the_eager_run():
     assert torch.equal(results[0].masks["camera"], results[1].masks["camera"])
 
 
+def test_without_gradients_every_step_runs_compiled_in_one_graph():
+    """Without gradients the first step runs the compiled step too (no requires-grad
+    difference to split on), also from an expanded, non-contiguous initial covariance,
+    in the one graph of the later steps; with gradients it runs eager (its belief needs
+    none, the later ones do) and the values are the same."""
+    ekf = camera_filter()
+    data = camera_data(ekf, 3, 6, seed=2)
+    ekf.compile_step = True
+    with torch.no_grad():
+        reference = run_camera(ekf, data)
+    eager_calls = []
+    original = ekf._step
+
+    def counted(*args):
+        eager_calls.append(args[0].shape)
+        return original(*args)
+
+    ekf._step = counted
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    expanded = {**data, "initial_cov": data["initial_cov"][:1].expand(3, 3, 3)}
+    assert not expanded["initial_cov"].is_contiguous()
+    with torch.no_grad():
+        again = run_camera(ekf, expanded)
+    assert eager_calls == []
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+    assert torch.equal(expanded["initial_cov"], data["initial_cov"])  # the same values
+    assert torch.equal(reference.mean, again.mean) and torch.equal(reference.cov, again.cov)
+    recorded = run_camera(ekf, data)
+    assert len(eager_calls) == 1
+    for a, b in ((reference.mean, recorded.mean), (reference.cov, recorded.cov)):
+        assert float((a - b.detach()).abs().max()) <= 1e-12
+
+
 def compiled_configs() -> list[str]:
     """The shipped configs that compile their filter's step."""
     names = []

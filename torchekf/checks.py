@@ -384,7 +384,11 @@ def check_filter_inputs(
 
 
 def _check_model_outputs(ekf, mean: Tensor, control: Tensor, dt: float) -> None:
-    """Evaluate every model once at the initial mean and compare output shapes."""
+    """Evaluate every model once at the initial means of the first two sequences and
+    compare output shapes: two show how a model handles the batch dimension (one could
+    hide a dimension it squeezes away), at a fraction of the cost of all B."""
+    where = f" (evaluated on the first 2 of {mean.shape[0]} sequences)" if len(mean) > 2 else ""
+    mean, control = mean[:2], control[:2]
     batch, n = mean.shape
     motion = ekf.motion
     label = f"motion model {type(motion).__name__}"
@@ -393,13 +397,13 @@ def _check_model_outputs(ekf, mean: Tensor, control: Tensor, dt: float) -> None:
             nxt = motion(mean, control, dt)
         except Exception as err:
             raise ModelOutputError(
-                f"{label} failed on the initial mean (B={batch}, n={n}): "
+                f"{label} failed on the initial mean (B={batch}, n={n}){where}: "
                 f"{type(err).__name__}: {err}"
             ) from err
         if not isinstance(nxt, Tensor) or tuple(nxt.shape) != (batch, n):
             got = tuple(nxt.shape) if isinstance(nxt, Tensor) else type(nxt).__name__
             raise ModelOutputError(
-                f"{label} must return the next state (B={batch}, n={n}), got {got}"
+                f"{label} must return the next state (B={batch}, n={n}), got {got}{where}"
             )
         for name, model in ekf.sensors.items():
             if getattr(model, "landmarks", ()) is None:
@@ -410,14 +414,14 @@ def _check_model_outputs(ekf, mean: Tensor, control: Tensor, dt: float) -> None:
                 z = model(mean)
             except Exception as err:
                 raise ModelOutputError(
-                    f"{label} failed on the initial mean (B={batch}, n={n}): "
+                    f"{label} failed on the initial mean (B={batch}, n={n}){where}: "
                     f"{type(err).__name__}: {err}"
                 ) from err
             if not isinstance(z, Tensor) or tuple(z.shape) != (batch, k, m):
                 got = tuple(z.shape) if isinstance(z, Tensor) else type(z).__name__
                 raise ModelOutputError(
                     f"{label} must return (B={batch}, K={k}, m={m}) predicted measurements, "
-                    f"got {got}"
+                    f"got {got}{where}"
                 )
 
 
