@@ -194,11 +194,12 @@ def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
     assert packed_blocks(present, [False] * 6) == [(None, None)] * 6
 
 
-@pytest.mark.parametrize("layout", ["no mask", "mask", "mask, strided z"])
+@pytest.mark.parametrize("layout", ["no mask", "mask", "mask, strided z", "mask, overflowing sum"])
 def test_measured_triples_are_the_measured_blocks_of_the_run(layout):
     """The schedule's (t, b, k) triples, which test finiteness only at the masked blocks,
     are exactly where :func:`measured_blocks` is true, in (t, b, k) order; a masked block
-    with a non-finite entry is not measured."""
+    with a non-finite entry is not measured. Finite entries whose sum overflows to inf
+    (the quick test of all of them at once) are all measured."""
     gen = torch.Generator().manual_seed(2)
     z = torch.randn(5, 7, 9, 3, generator=gen, dtype=torch.float64)
     z[0, 1, 2, 0] = float("nan")
@@ -210,6 +211,10 @@ def test_measured_triples_are_the_measured_blocks_of_the_run(layout):
     if layout == "mask, strided z":
         z = z.transpose(0, 1).contiguous().transpose(0, 1)
         assert not z.is_contiguous()
+    if layout == "mask, overflowing sum":
+        # Every masked entry finite and huge: their sum overflows to inf.
+        z = torch.where(mask[..., None], torch.full_like(z, 1.7e308), z)
+        assert torch.isinf(z[mask].sum()) and torch.isfinite(z[mask]).all()
     expected = torch.nonzero(measured_blocks(z, mask).transpose(0, 1))
     assert torch.equal(core.measured_triples(z, mask), expected)
     assert 0 < len(expected) < z[..., 0].numel()
