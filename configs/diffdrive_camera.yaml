@@ -23,8 +23,8 @@ model:
     max_iter: 20
     history_size: 20
   export_path: runs/diffdrive_camera/learned_params.yaml
-  # The training evaluations run the filter's compiled step (compiled once, ≈ 1 min cold;
-  # then ≈ 3.5× faster per evaluation); validation and the report run eager.
+  # The training evaluations run the filter's compiled step (compiled once, ≈ 30 s cold;
+  # then ≈ 4× faster per evaluation); validation and the report run eager.
   compile_training: true
   standard_errors_rows_per_pass: 5  # the report's Hessian, 5 rows per pass: 10 s in 1.1 GB (1 row: 19 s in 0.7 GB)
   filter:
