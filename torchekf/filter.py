@@ -1390,11 +1390,12 @@ class ExtendedKalmanFilter(nn.Module):
         process_cov = self.process_noise.matrix()
         chols = tuple(self.measurement_noise[name].cholesky() for name in order)
         gates = self.active_gates()
-        step_fn = self._step if checked or not self.compile_step else self._compiled_step()
+        compiled = self.compile_step and not checked
+        step_fn = self._compiled_step() if compiled else self._step
         by_row = tuple(schedules[name].triples is not None for name in order)
         plan = [schedules[name] for name in order]
         recording = torch.is_grad_enabled()
-        if step_fn is not self._step:
+        if compiled:
             # The compiled step's own outputs are contiguous: so must its first inputs be
             # (an expanded initial_cov would be a second graph).
             initial_mean, initial_cov = initial_mean.contiguous(), initial_cov.contiguous()
