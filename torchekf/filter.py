@@ -101,9 +101,9 @@ GATE_STATISTICS = ("predicted", "leave_one_out")
 # torch.compile's guards already checked. Both regimes compile scalar C++
 # (``cpp.simdlen`` 1: no SIMD): the step's loops gather packed rows by index and run
 # d, m ≤ 8 small-matrix algebra entry by entry, which inductor's vectorised code does no
-# faster (2-core AVX2 machine, float64: forward B = 1, 64, 1024, 4096 the same or up to
-# 6 % faster without, forward+backward B = 4096 1.5× faster) and compiles in a third
-# less time (the default training step: 26 s instead of 37 s).
+# faster (2-core AVX2 machine: forward B = 1, 64, 1024, 4096 the same or up to 6 %
+# faster without, forward+backward B = 4096 1.5× faster, float32 forward B = 4096 1.3×)
+# and compiles in a third less time (the default training step: 26 s instead of 37 s).
 FEW_SEQUENCES = 256
 COMPILE_OPTIONS: dict[str, dict[str, object]] = {
     "few": {"force_pointwise_cat": True, "size_asserts": False, "cpp.simdlen": 1},
@@ -1199,18 +1199,9 @@ class ExtendedKalmanFilter(nn.Module):
                 message=r"`torch\._prims_common\.check` is deprecated",
                 category=FutureWarning,
             )
-            # float32 keeps inductor's vectorised code: with scalar C++ the float32 test
-            # fit (tests/test_float32_training.py, 8 × 50 steps, 6 epochs) ended at
-            # max |∂L/∂θ| 3.7e-3 instead of 3.2e-4 — a float32 L-BFGS path follows the
-            # kernels' round-off, and float64 is what the scalar code was measured on.
             self._compiled = {
-                (regime, vectorised): torch.compile(
-                    self._step,
-                    dynamic=False,
-                    options={**options, **({"cpp.simdlen": None} if vectorised else {})},
-                )
+                regime: torch.compile(self._step, dynamic=False, options=options)
                 for regime, options in COMPILE_OPTIONS.items()
-                for vectorised in (False, True)
             }
 
         def run(*args: object) -> tuple[Tensor, ...]:
@@ -1219,7 +1210,7 @@ class ExtendedKalmanFilter(nn.Module):
             mean = args[0]
             regime = "few" if mean.shape[0] <= FEW_SEQUENCES else "many"
             try:
-                return self._compiled[regime, mean.dtype != torch.float64](*args)
+                return self._compiled[regime](*args)
             except torch._dynamo.exc.TorchDynamoException as err:
                 reason = str(err).strip().splitlines()[0] if str(err).strip() else ""
                 warnings.warn(
