@@ -44,3 +44,15 @@ def float64_default():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(previous)
+
+
+@pytest.fixture(autouse=True)
+def fresh_compile_caches():
+    """Each test starts with torch.compile's in-memory caches empty. Dynamo keeps the
+    compiled frames of the filter's step per code object, across filter instances, and
+    past its recompile limit runs the frame uncompiled: one test's compilations would
+    otherwise change a later test's numerical path (a float32 fit then ends elsewhere)."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    yield
