@@ -48,10 +48,12 @@ def float64_default():
 
 @pytest.fixture(autouse=True)
 def fresh_compile_caches():
-    """Each test starts with torch.compile's in-memory caches empty. Dynamo keeps the
-    compiled frames of the filter's step per code object, across filter instances, and
-    past its recompile limit runs the frame uncompiled: one test's compilations would
-    otherwise change a later test's numerical path (a float32 fit then ends elsewhere)."""
+    """Each test starts with torch.compile's in-memory caches empty, so that one test's
+    compilations cannot change a later test's numerical path (measured: the float32
+    stationary-point fit run after tests/test_lean_step.py in one process ended at
+    max |∂L/∂θ| 3.7e-3 instead of below 1e-3). Dynamo keeps the compiled frames of the
+    filter's step per code object, across filter instances, and runs the frame
+    uncompiled past its recompile limit: the likely mechanism, not confirmed."""
     import torch._dynamo
 
     torch._dynamo.reset()

@@ -516,7 +516,7 @@ def measured_rows(measurement: Tensor, mask: Tensor | None) -> tuple[Tensor, Ten
     if measurement.is_contiguous():
         # One flat row index: cheaper than indexing with three index tensors.
         steps, blocks, m = measurement.shape[1:]
-        entries = measurement.view(-1, m).index_select(0, (b * steps + t) * blocks + k)
+        entries = measurement.view(-1, m).index_select(0, _flat_block_index(t, b, k, steps, blocks))
     else:
         entries = measurement[b, t, k]
     # A finite sum means every entry is finite (an inf or NaN makes the sum inf or NaN):
@@ -526,6 +526,12 @@ def measured_rows(measurement: Tensor, mask: Tensor | None) -> tuple[Tensor, Ten
         return triples, entries
     finite = torch.isfinite(entries).all(-1)
     return (triples, entries) if bool(finite.all()) else (triples[finite], entries[finite])
+
+
+def _flat_block_index(t: Tensor, b: Tensor, k: Tensor, steps: int, blocks: int) -> Tensor:
+    """The row of block (b, t, k) in a contiguous ``(B, T, K, …)`` tensor viewed as
+    ``(B·T·K, …)``: (b·T + t)·K + k."""
+    return (b * steps + t) * blocks + k
 
 
 def measured_blocks(measurement: Tensor, mask: Tensor | None) -> Tensor:
@@ -1474,4 +1480,5 @@ def scatter_rows(rows: Tensor, schedule: SensorSchedule, shape: torch.Size) -> T
     t, b, k = schedule.triples.unbind(-1)
     # One flat index into (B·T·K, *E): half the time of indexing with three tensors.
     flat = rows.new_zeros((batch * steps * blocks,) + rows.shape[1:])
-    return flat.index_put(((b * steps + t) * blocks + k,), rows).view(tuple(shape) + rows.shape[1:])
+    flat = flat.index_put((_flat_block_index(t, b, k, steps, blocks),), rows)
+    return flat.view(tuple(shape) + rows.shape[1:])
