@@ -52,8 +52,10 @@ def fresh_compile_caches():
     compilations cannot change a later test's numerical path (measured: the float32
     stationary-point fit run after tests/test_lean_step.py in one process ended at
     max |∂L/∂θ| 3.7e-3 instead of below 1e-3). Dynamo keeps the compiled frames of the
-    filter's step per code object, across filter instances, and runs the frame
-    uncompiled past its recompile limit: the likely mechanism, not confirmed."""
+    filter's step per code object, across filter instances, and ran the step uncompiled
+    past its recompile limit of 8 (reproduced: four batch sizes, then every step eager);
+    the filter now sets its own limit (``torchekf.filter.COMPILE_LIMIT``) and warns past
+    it, and a test's compilations still do not reach the next test."""
     import torch._dynamo
 
     torch._dynamo.reset()

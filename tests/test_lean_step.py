@@ -1,6 +1,8 @@
 """The lean step of the EKF: no host synchronisation inside the time loop, one graph for
 ``torch.compile``, and a compiled step whose outputs and gradients equal the eager ones."""
 
+import warnings
+
 import pytest
 import torch
 import torch._dynamo
@@ -186,8 +188,12 @@ def test_without_gradients_every_step_runs_compiled_in_one_graph():
     ekf = camera_filter()
     data = camera_data(ekf, 3, 6, seed=2)
     ekf.compile_step = True
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     with torch.no_grad():
         reference = run_camera(ekf, data)
+    # One graph for all steps: with duck sizing the first step's row offset (1) equalled
+    # a stride, and the later steps compiled a second graph.
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 1
     eager_calls = []
     original = ekf._step
 
@@ -209,6 +215,65 @@ def test_without_gradients_every_step_runs_compiled_in_one_graph():
     assert len(eager_calls) == 1
     for a, b in ((reference.mean, recorded.mean), (reference.cov, recorded.cov)):
         assert float((a - b.detach()).abs().max()) <= 1e-12
+
+
+def spy_on_eager_steps(ekf: ExtendedKalmanFilter) -> list[torch.Size]:
+    """The batch shapes of the steps that ``ekf`` runs uncompiled from now on (once its
+    compiled step is built: it compiles the ``_step`` that it finds)."""
+    calls = []
+    original = ekf._step
+
+    def counted(*args):
+        calls.append(args[0].shape)
+        return original(*args)
+
+    ekf._step = counted
+    return calls
+
+
+def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch, capfd):
+    """With ``COMPILE_LIMIT`` compilations of the step in the process, a run that needs
+    another warns (naming the limit) and runs uncompiled with the eager values, instead
+    of dynamo's silent fallback with a log line; a shape compiled before still runs
+    compiled."""
+    monkeypatch.setattr(filter_module, "COMPILE_LIMIT", 1)
+    ekf = camera_filter()
+    two, three = camera_data(ekf, 2, 6), camera_data(ekf, 3, 6)
+    with torch.no_grad():
+        eager = run_camera(ekf, three)
+        ekf.compile_step = True
+        run_camera(ekf, two)  # the one compilation
+        graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+        eager_calls = spy_on_eager_steps(ekf)
+        with pytest.warns(UserWarning, match=r"compiled 1 times.*COMPILE_LIMIT"):
+            over = run_camera(ekf, three)
+        assert eager_calls == [torch.Size([3, 3])] * 6
+        assert torch.equal(over.mean, eager.mean) and torch.equal(over.cov, eager.cov)
+        assert torch.equal(over.log_likelihood, eager.log_likelihood)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message="compile_step")
+            run_camera(ekf, two)
+    assert len(eager_calls) == 6  # B = 2 ran compiled again
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+    assert "recompile_limit" not in capfd.readouterr().err  # dynamo's own log line dropped
+
+
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_the_filter_compiles_its_step_past_dynamos_own_limit():
+    """The step's compilations are bounded by ``COMPILE_LIMIT``, not by dynamo's
+    ``recompile_limit`` (8 by default; 1 here): a second batch size compiles a second
+    graph, without a warning and without an uncompiled step."""
+    ekf = camera_filter()
+    ekf.compile_step = True
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("error", message="compile_step")
+        run_camera(ekf, camera_data(ekf, 2, 4))
+        eager_calls = spy_on_eager_steps(ekf)  # once the compiled step is built
+        run_camera(ekf, camera_data(ekf, 3, 4))
+    assert eager_calls == []
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 2
+    assert torch._dynamo.config.recompile_limit == 1  # dynamo's own setting is left alone
 
 
 def compiled_configs() -> list[str]:

@@ -43,10 +43,11 @@ nothing becomes NaN. Residuals go through the measurement space's ``local`` (ang
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 
 import torch
@@ -109,6 +110,53 @@ COMPILE_OPTIONS: dict[str, dict[str, object]] = {
     "few": {"force_pointwise_cat": True, "size_asserts": False, "cpp.simdlen": 1},
     "many": {"size_asserts": False, "cpp.simdlen": 1},
 }
+
+# How many compilations of the filter's step one process keeps. torch.compile keeps them
+# per code object — one for every filter instance, configuration, batch size, dtype and
+# grad mode — and past its own limit (8) runs the step uncompiled with no more than a log
+# line; a notebook that compares a few scenarios in float32 and float64 reaches 8.
+COMPILE_LIMIT = 64
+
+
+class _DropRecompileLimitLog(logging.Filter):
+    """Drops dynamo's log line on a hit recompile limit: the filter warns itself."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "recompile_limit" not in str(record.msg)
+
+
+_DYNAMO_LOG = logging.getLogger("torch._dynamo.convert_frame")
+
+
+@contextmanager
+def compile_settings() -> Iterator[None]:
+    """torch.compile's settings for the compiled step, within a run of steps.
+
+    - ``COMPILE_LIMIT`` compilations of the step instead of dynamo's 8, and a hit limit
+      raised (the step warns and runs uncompiled) instead of logged.
+    - No duck sizing: with it, sizes and storage offsets that happen to be equal at the
+      first compilation become guards. A packed step's rows are views into the run's
+      rows, at an offset that a dynamic row count makes symbolic, and the first compiled
+      step's offset (1) equalled a stride: every later step compiled a second graph
+      (the cold warm-up twice as long), whose code also ran slower (B = 4096 forward:
+      645 ms instead of 541 ms per run of 100 steps).
+    """
+    # Imported here: torch.compile has loaded them already, a plain filter need not.
+    import torch._dynamo
+    import torch.fx.experimental._config
+
+    drop = _DropRecompileLimitLog()
+    _DYNAMO_LOG.addFilter(drop)
+    try:
+        with (
+            torch._dynamo.config.patch(
+                recompile_limit=COMPILE_LIMIT, fail_on_recompile_limit_hit=True
+            ),
+            torch.fx.experimental._config.patch(use_duck_shape=False),
+        ):
+            yield
+    finally:
+        _DYNAMO_LOG.removeFilter(drop)
 
 
 def symmetrize(mat: Tensor) -> Tensor:
@@ -1210,13 +1258,28 @@ class ExtendedKalmanFilter(nn.Module):
                 for regime, options in COMPILE_OPTIONS.items()
             }
 
+        over_limit = False
+
         def run(*args: object) -> tuple[Tensor, ...]:
-            if self._compile_failed:
+            nonlocal over_limit
+            if self._compile_failed or over_limit:
                 return self._step(*args)
             mean = args[0]
             regime = "few" if mean.shape[0] <= FEW_SEQUENCES else "many"
             try:
                 return self._compiled[regime](*args)
+            except torch._dynamo.exc.FailOnRecompileLimitHit:
+                warnings.warn(
+                    f"compile_step: the filter's step has been compiled {COMPILE_LIMIT} "
+                    "times in this process (torchekf.filter.COMPILE_LIMIT; one compilation "
+                    "per filter configuration, batch size, dtype and grad mode, over all "
+                    "filters): this run, which needs another, runs uncompiled (the same "
+                    "results); runs of the shapes already compiled still run compiled. "
+                    "Keep the shapes fixed (one batch size) or raise COMPILE_LIMIT",
+                    stacklevel=2,
+                )
+                over_limit = True
+                return self._step(*args)
             except torch._dynamo.exc.TorchDynamoException as err:
                 reason = str(err).strip().splitlines()[0] if str(err).strip() else ""
                 warnings.warn(
@@ -1444,6 +1507,7 @@ class ExtendedKalmanFilter(nn.Module):
             inputs=(process_cov, controls, *chols, *(measurements[name] for name in order)),
             leaves=(*self.parameters(), *self.buffers()),
             num_rows=num_rows,
+            context=compile_settings if compiled else nullcontext,
         )
         mean, cov, ll, nis, count, *rest = outs
         per_block = iter(rest[: len(rest) - num_rows])

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import gc
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 import torch
 from torch import Tensor
@@ -66,16 +66,18 @@ def _run(
     start: int,
     stop: int,
     num_rows: int,
+    context: Callable[[], AbstractContextManager] = nullcontext,
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
-    """Steps start..stop−1; returns the carry and the outputs, stacked along dimension 1
-    (the last ``num_rows`` concatenated along dimension 0)."""
+    """Steps start..stop−1 within ``context()``; returns the carry and the outputs,
+    stacked along dimension 1 (the last ``num_rows`` concatenated along dimension 0)."""
     outputs = []
-    for t in range(start, stop):
-        try:
-            carry, out = step(t, carry, inputs)
-        except FilterDivergenceError as err:
-            raise err.at(step=t) from None
-        outputs.append(out)
+    with context():
+        for t in range(start, stop):
+            try:
+                carry, out = step(t, carry, inputs)
+            except FilterDivergenceError as err:
+                raise err.at(step=t) from None
+            outputs.append(out)
     per_output = list(zip(*outputs))
     stacked = len(per_output) - num_rows
     return carry, (
@@ -130,6 +132,7 @@ def scan(
     inputs: Sequence[Tensor] = (),
     leaves: Sequence[Tensor] = (),
     num_rows: int = 0,
+    context: Callable[[], AbstractContextManager] = nullcontext,
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """Run ``step`` for t = 0..T−1 and stack its per-step outputs along dimension 1.
 
@@ -150,6 +153,10 @@ def scan(
         num_rows: the last ``num_rows`` outputs are rows ``(N_t, ...)`` whose number
             varies from step to step: they are concatenated over t to ``(Σ_t N_t, ...)``
             instead of stacked.
+        context: a context manager factory entered around every run of steps: the whole
+            loop, or each chunk's forward pass and its recomputation in the backward pass
+            (settings that the steps need wherever they run, once per run of steps
+            instead of once per step).
 
     Returns:
         ``(final carry, outputs)`` with each output stacked to ``(B, T, ...)`` (rows
@@ -160,9 +167,9 @@ def scan(
     carry, inputs = tuple(carry), tuple(inputs)
     with collector_paused():
         if checkpoint_every is None or not torch.is_grad_enabled():
-            return _run(step, carry, inputs, 0, num_steps, num_rows)
+            return _run(step, carry, inputs, 0, num_steps, num_rows, context)
         every = int(checkpoint_every)
-        return _checkpointed(step, carry, inputs, leaves, num_steps, every, num_rows)
+        return _checkpointed(step, carry, inputs, leaves, num_steps, every, num_rows, context)
 
 
 def _checkpointed(
@@ -173,6 +180,7 @@ def _checkpointed(
     num_steps: int,
     checkpoint_every: int,
     num_rows: int,
+    context: Callable[[], AbstractContextManager],
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """:func:`scan` in chunks of ``checkpoint_every`` steps, each a :class:`_Checkpointed`."""
     leaves = tuple(p for p in leaves if p.requires_grad)
@@ -183,7 +191,7 @@ def _checkpointed(
 
         def chunk(*state: Tensor, start: int = start, stop: int = stop) -> tuple[Tensor, ...]:
             own, given = state[:num_carry], state[num_carry:]
-            new, outputs = _run(step, own, given, start, stop, num_rows)
+            new, outputs = _run(step, own, given, start, stop, num_rows, context)
             return (*new, *outputs)
 
         sizes = (num_carry, len(inputs))
