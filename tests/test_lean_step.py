@@ -276,6 +276,33 @@ def test_the_filter_compiles_its_step_past_dynamos_own_limit():
     assert torch._dynamo.config.recompile_limit == 1  # dynamo's own setting is left alone
 
 
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_a_checkpointed_compiled_unroll_compiles_its_recomputation_too():
+    """``checkpoint_every`` with ``compile_step``: the chunks' forward passes (without
+    recording) are one graph — the first chunk's carry needs no gradient, a later
+    one's is an output of the chunk before; detached they are alike — and their
+    recomputation in the backward pass (recording) is the second, compiled during the
+    backward pass under the filter's own compile limit too (dynamo's is 1 here). Only
+    the first step runs eager, in the forward pass and in its recomputation, and the
+    gradients equal the plain eager unroll's to 1e-12."""
+    ekf = camera_filter()
+    data = camera_data(ekf, 3, 6, seed=4)
+    run_camera(ekf, data).log_likelihood.sum().backward()
+    eager = [p.grad.clone() for p in ekf.parameters()]
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    with temporarily(ekf, compile_step=True, checkpoint_every=3):
+        run_camera(ekf, data).log_likelihood.sum().backward()
+        # Both graphs (past dynamo's limit of 1 it would run the frame uncompiled itself).
+        assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 2
+        eager_calls = spy_on_eager_steps(ekf)
+        ekf.zero_grad()
+        run_camera(ekf, data).log_likelihood.sum().backward()
+    assert eager_calls == [torch.Size([3, 3])] * 2
+    for plain, checkpointed in zip(eager, (p.grad for p in ekf.parameters())):
+        scale = max(1.0, float(plain.abs().max()))
+        assert float((plain - checkpointed).abs().max()) <= 1e-12 * scale
+
+
 def compiled_configs() -> list[str]:
     """The shipped configs that compile their filter's step."""
     names = []

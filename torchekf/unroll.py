@@ -95,7 +95,10 @@ class _Checkpointed(torch.autograd.Function):
         # leaves are the caller's and stay alive with the graph.
         ctx.chunk, ctx.sizes, ctx.tensors = chunk, sizes, tensors
         num_carry, num_inputs = sizes
-        outputs = chunk(*tensors[: num_carry + num_inputs])
+        # Nothing is recorded here: detached, every chunk's tensors arrive alike (the
+        # first chunk's carry needs no gradient, a later one's, an output of the chunk
+        # before, does), so that a compiled step is one graph for all chunks, not two.
+        outputs = chunk(*(t.detach() for t in tensors[: num_carry + num_inputs]))
         ctx.mark_non_differentiable(*(o for o in outputs if not o.is_floating_point()))
         return outputs
 
