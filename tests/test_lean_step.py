@@ -180,6 +180,20 @@ def test_one_sequence_compiles_and_equals_the_eager_run():
     assert torch.equal(results[0].masks["camera"], results[1].masks["camera"])
 
 
+def spy_on_eager_steps(ekf: ExtendedKalmanFilter) -> list[torch.Size]:
+    """The batch shapes of the steps that ``ekf`` runs uncompiled from now on (once its
+    compiled step is built: it compiles the ``_step`` that it finds)."""
+    calls = []
+    original = ekf._step
+
+    def counted(*args):
+        calls.append(args[0].shape)
+        return original(*args)
+
+    ekf._step = counted
+    return calls
+
+
 def test_without_gradients_every_step_runs_compiled_in_one_graph():
     """Without gradients the first step runs the compiled step too (no requires-grad
     difference to split on), also from an expanded, non-contiguous initial covariance,
@@ -194,14 +208,7 @@ def test_without_gradients_every_step_runs_compiled_in_one_graph():
     # One graph for all steps: with duck sizing the first step's row offset (1) equalled
     # a stride, and the later steps compiled a second graph.
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 1
-    eager_calls = []
-    original = ekf._step
-
-    def counted(*args):
-        eager_calls.append(args[0].shape)
-        return original(*args)
-
-    ekf._step = counted
+    eager_calls = spy_on_eager_steps(ekf)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     expanded = {**data, "initial_cov": data["initial_cov"][:1].expand(3, 3, 3)}
     assert not expanded["initial_cov"].is_contiguous()
@@ -215,20 +222,6 @@ def test_without_gradients_every_step_runs_compiled_in_one_graph():
     assert len(eager_calls) == 1
     for a, b in ((reference.mean, recorded.mean), (reference.cov, recorded.cov)):
         assert float((a - b.detach()).abs().max()) <= 1e-12
-
-
-def spy_on_eager_steps(ekf: ExtendedKalmanFilter) -> list[torch.Size]:
-    """The batch shapes of the steps that ``ekf`` runs uncompiled from now on (once its
-    compiled step is built: it compiles the ``_step`` that it finds)."""
-    calls = []
-    original = ekf._step
-
-    def counted(*args):
-        calls.append(args[0].shape)
-        return original(*args)
-
-    ekf._step = counted
-    return calls
 
 
 def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch, capfd):
