@@ -1,6 +1,7 @@
 """The lean step of the EKF: no host synchronisation inside the time loop, one graph for
 ``torch.compile``, and a compiled step whose outputs and gradients equal the eager ones."""
 
+import logging
 import warnings
 
 import pytest
@@ -224,7 +225,18 @@ def test_without_gradients_every_step_runs_compiled_in_one_graph():
         assert float((a - b.detach()).abs().max()) <= 1e-12
 
 
-def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch, capfd):
+class RecordedLog(logging.Handler):
+    """The messages that reach a logger's handlers."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch):
     """With ``COMPILE_LIMIT`` compilations of the step in the process, a run that needs
     another warns (naming the limit) and runs uncompiled with the eager values, instead
     of dynamo's silent fallback with a log line; a shape compiled before still runs
@@ -238,8 +250,14 @@ def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatc
         run_camera(ekf, two)  # the one compilation
         graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
         eager_calls = spy_on_eager_steps(ekf)
-        with pytest.warns(UserWarning, match=r"compiled 1 times.*COMPILE_LIMIT"):
-            over = run_camera(ekf, three)
+        dynamo_log = logging.getLogger("torch._dynamo.convert_frame")
+        recorded = RecordedLog()
+        dynamo_log.addHandler(recorded)
+        try:
+            with pytest.warns(UserWarning, match=r"compiled 1 times.*COMPILE_LIMIT"):
+                over = run_camera(ekf, three)
+        finally:
+            dynamo_log.removeHandler(recorded)
         assert eager_calls == [torch.Size([3, 3])] * 6
         assert torch.equal(over.mean, eager.mean) and torch.equal(over.cov, eager.cov)
         assert torch.equal(over.log_likelihood, eager.log_likelihood)
@@ -248,7 +266,8 @@ def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatc
             run_camera(ekf, two)
     assert len(eager_calls) == 6  # B = 2 ran compiled again
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
-    assert "recompile_limit" not in capfd.readouterr().err  # dynamo's own log line dropped
+    # Dynamo's own log line of the hit limit is dropped (the warning above replaces it).
+    assert not [m for m in recorded.messages if "recompile_limit" in m], recorded.messages
 
 
 @torch._dynamo.config.patch(recompile_limit=1)

@@ -114,7 +114,8 @@ COMPILE_OPTIONS: dict[str, dict[str, object]] = {
 # How many compilations of the filter's step one process keeps. torch.compile keeps them
 # per code object — one for every filter instance, configuration, batch size, dtype and
 # grad mode — and past its own limit (8) runs the step uncompiled with no more than a log
-# line; a notebook that compares a few scenarios in float32 and float64 reaches 8.
+# line; three scenarios, each in float32 and float64, trained and then filtered without
+# gradients, are 12.
 COMPILE_LIMIT = 64
 
 
@@ -122,7 +123,7 @@ class _DropRecompileLimitLog(logging.Filter):
     """Drops dynamo's log line on a hit recompile limit: the filter warns itself."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return "recompile_limit" not in str(record.msg)
+        return "recompile_limit" not in record.getMessage()
 
 
 _DYNAMO_LOG = logging.getLogger("torch._dynamo.convert_frame")
