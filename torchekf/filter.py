@@ -1418,9 +1418,10 @@ class ExtendedKalmanFilter(nn.Module):
                 triples[:, 0] * batch + triples[:, 1], minlength=steps * batch
             )
             kept = per_sample.view(steps, batch).amax(1).tolist()
-            if self.compile_step and max(kept) > 0:
+            most = max(kept)
+            if self.compile_step and most > 0:
                 # One fixed size: a compiled step is built once per distinct shape.
-                kept = [max(kept) if k else 0 for k in kept]
+                kept = [most if k else 0 for k in kept]
             pack = [
                 z.shape[2] > 1
                 and k > 0
