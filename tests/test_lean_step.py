@@ -101,23 +101,26 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
 
 
 @pytest.mark.parametrize(
-    "mode, statistic, regime",
+    "mode, statistic, regime, rows",
     [
-        ("reject", "predicted", "few"),
-        ("huber", "leave_one_out", "few"),
-        ("reject", "predicted", "many"),
+        ("reject", "predicted", "few", "fixed"),
+        ("huber", "leave_one_out", "few", "dynamic"),
+        ("reject", "predicted", "many", "dynamic"),
     ],
 )
 def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
-    mode, statistic, regime, monkeypatch
+    mode, statistic, regime, rows, monkeypatch
 ):
     """``compile_step=True``: every output and the gradient of the log-likelihood with
     respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
     their scale (the compiled step writes its small-matrix algebra out, the eager one
     calls LAPACK / BLAS), and the steps' different numbers of measured blocks share one
-    compiled graph (the packed rows' count is dynamic). Both batch regimes' inductor
-    options (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many"."""
+    compiled graph: padded to one fixed N (this run's at most 32 rows per step) or, with
+    FIXED_ROWS empty, with N dynamic. Both batch regimes' inductor options
+    (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many"."""
     monkeypatch.setattr(filter_module, "FEW_SEQUENCES", 16 if regime == "few" else 0)
+    if rows == "dynamic":
+        monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
     ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
     rows = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))

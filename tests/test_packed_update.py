@@ -167,14 +167,23 @@ def test_by_row_and_gathered_measurements_need_blocks_and_rows_of_their_shape():
         update(*args, blocks=blocks, live=live, block_measurements=z[0, :4])
 
 
-def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
+@pytest.mark.parametrize("samples", [4, 40])
+def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile(samples):
+    """Without compile: each step's measured pairs. For compile, padded with dead rows:
+    a run with few rows per step (4 samples) to one fixed size for every step, the first
+    of FIXED_ROWS that holds its most; a larger run (40 samples, past FIXED_ROWS) to at
+    least 2 rows, with N marked dynamic."""
     gen = torch.Generator().manual_seed(1)
-    present = torch.rand(4, 6, 7, generator=gen) < 0.3
+    present = torch.rand(samples, 6, 7, generator=gen) < 0.3
     present[:, 2] = False  # a step where nothing is measured
     present[:, 3] = False
-    present[1, 3, 5] = True  # a step with one block: padded to two rows for compile
+    present[1, 3, 5] = True  # a step with one block: padded for compile
     pack = [bool(present[:, t].any()) for t in range(6)]
     pack[4] = False  # a step that stays padded
+    counts = [int(present[:, t].sum()) for t in range(6)]
+    most = max(c for c, on in zip(counts, pack) if on)
+    fixed_rows = next((n for n in core.FIXED_ROWS if most <= n), None)
+    assert (fixed_rows is None) == (samples == 40)
     free = packed_blocks(present, pack)
     fixed = packed_blocks(present, pack, fixed=True)
     for t in range(6):
@@ -185,13 +194,40 @@ def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile():
         blocks, live = free[t]
         assert live is None and torch.equal(blocks, expected)
         blocks, live = fixed[t]
-        rows = max(2, len(expected))
+        rows = fixed_rows or max(2, len(expected))
         assert blocks.shape == (rows, 2) and live.shape == (rows,)
         assert torch.equal(blocks[live], expected) and not live[len(expected) :].any()
-        # N is marked dynamic: one compiled step for every step's N.
-        assert blocks._dynamo_dynamic_indices == {0} == live._dynamo_dynamic_indices
-    assert len(fixed[3][0]) == 2 and fixed[3][1].tolist() == [True, False]
+        # One layout for every step (views of one buffer): one compiled graph.
+        assert blocks.stride() == fixed[0][0].stride()
+        # A dynamic N: one compiled step for every step's N; a fixed N is not marked.
+        marks = {0} if fixed_rows is None else set()
+        assert getattr(blocks, "_dynamo_dynamic_indices", set()) == marks
+        assert getattr(live, "_dynamo_dynamic_indices", set()) == marks
+    assert fixed[3][1].tolist() == [True] + [False] * (len(fixed[3][1]) - 1)
     assert packed_blocks(present, [False] * 6) == [(None, None)] * 6
+
+
+def test_the_schedules_rows_are_each_steps_measurements_padded_with_zeros():
+    """The compiled schedule's z rows: each step's measured blocks' z in the order of its
+    pairs, zeros in the padding rows, for a run padded to a fixed N (one sample) and one
+    with a dynamic N (60 samples), with an unpacked step's blocks left out."""
+    gen = torch.Generator().manual_seed(2)
+    for samples in (1, 60):
+        z = torch.randn(samples, 5, 7, 3, generator=gen, dtype=torch.float64)
+        mask = torch.rand(samples, 5, 7, generator=gen) < 0.4
+        mask[:, 1] = False
+        mask[0, 1, 3] = True  # one block only
+        pack = [True, True, False, True, True]
+        triples, entries = core.measured_rows(z, mask)
+        steps = core._packed_steps(triples, entries, pack, fixed=True)
+        for t, (blocks, live, rows) in enumerate(steps):
+            if not pack[t]:
+                assert blocks is None and live is None and rows is None
+                continue
+            b, k = blocks[live].unbind(-1)
+            assert torch.equal(blocks[live], torch.nonzero(mask[:, t]))
+            assert torch.equal(rows[live], z[b, t, k])
+            assert not rows[~live].any() and not blocks[~live].any()
 
 
 @pytest.mark.parametrize("layout", ["no mask", "mask", "mask, strided z", "mask, overflowing sum"])
@@ -233,7 +269,7 @@ def test_schedule_returns_a_many_block_sensor_by_row_and_the_filter_scatters_it(
     ekf = camera_filter()
     data = camera_data(ekf, batch=3, steps=8)
     data["mask_camera"][:, 2] = False  # a step without measurements
-    # A step with one measured block (padded to 2 rows when compiled).
+    # A step with one measured block (padded when compiled: to the run's fixed N).
     data["mask_camera"][1:, 5] = False
     seen = torch.nonzero(measured_blocks(data["meas_camera"][0, 5], data["mask_camera"][0, 5]))
     data["mask_camera"][0, 5, seen[1:, 0]] = False
@@ -245,7 +281,9 @@ def test_schedule_returns_a_many_block_sensor_by_row_and_the_filter_scatters_it(
     assert torch.equal(plan.triples, core.measured_triples(z["camera"], masks["camera"]))
     if compiled:
         assert plan.real is not None and (~plan.real).sum() > 0
-        assert len(plan.blocks[5]) == 2 and plan.live[5].tolist() == [True, False]
+        rows = len(plan.blocks[0])
+        assert rows in core.FIXED_ROWS and {len(b) for b in plan.blocks if b is not None} == {rows}
+        assert plan.live[5].tolist() == [True] + [False] * (rows - 1)
     assert ekf.update_schedule(z, masks, ("camera",), "covariance")["camera"].triples is None
     by_row = run_camera(ekf, data)
     unpacked = run_camera(ekf, data, update_form="covariance")

@@ -111,6 +111,16 @@ COMPILE_OPTIONS: dict[str, dict[str, object]] = {
     "many": {"size_asserts": False, "cpp.simdlen": 1},
 }
 
+# A compiled run whose steps measure at most FIXED_ROWS[-1] blocks (over all its
+# sequences) pads every packed step to the first of these sizes that holds them, instead
+# of marking the row count N dynamic: such a step costs the call, not its rows, and a
+# dynamic N costs marks on every step's input and output rows, symbolic size guards and
+# size arithmetic in every call — B = 1 forward 1.5× faster — for at most three
+# compilations. Larger
+# runs keep a dynamic N (padding to a fixed size would add rows' work: B = 256 forward
+# 10 % slower).
+FIXED_ROWS = (8, 16, 32)
+
 # How many compilations of the filter's step one process keeps. torch.compile keeps them
 # per code object — one for every filter instance, configuration, batch size, dtype and
 # grad mode — and past its own limit (8) runs the step uncompiled with no more than a log
@@ -458,8 +468,9 @@ def packed_blocks(
     Args:
         present: the measured blocks ``(B, T, K)``.
         pack: per step, whether it runs packed.
-        fixed: for ``torch.compile``: pad every packed step to at least 2 rows (live
-            false) and mark N dynamic, so that one compiled step serves every step.
+        fixed: for ``torch.compile``: pad every packed step (live false) to the fixed N
+            of ``FIXED_ROWS`` that holds the run's most rows, or, past those, to at least
+            2 rows and mark N dynamic, so that one compiled step serves every step.
 
     Returns:
         Per step t: ``(blocks (N_t, 2), live (N_t,) or None)``, the (sample, block) pairs
@@ -481,27 +492,52 @@ def _packed_steps(
     if not any(pack):
         return [(None, None, None)] * steps
     counts = torch.bincount(triples[:, 0], minlength=steps).tolist()
-    per_step = triples[:, 1:].split(counts)
-    per_step_z = entries.split(counts) if entries is not None else [None] * steps
+    if not fixed:
+        per_step = triples[:, 1:].split(counts)
+        per_step_z = entries.split(counts) if entries is not None else [None] * steps
+        return [
+            (pairs, None, z) if on else (None, None, None)
+            for pairs, z, on in zip(per_step, per_step_z, pack)
+        ]
+    # Padding rows are live false. A run whose steps have at most FIXED_ROWS[-1] rows pads
+    # every packed step to one fixed N; a larger run pads to at least 2 rows (torch.compile
+    # specialises sizes 0 and 1) and marks N dynamic. The steps' tensors are views of one
+    # buffer each, so that every step's have the same strides (one compiled graph, not one
+    # per layout); a loop of per-step pads cost more than the time loop itself at B = 1.
+    most = max(c for c, on in zip(counts, pack) if on)
+    fixed_rows = next((n for n in FIXED_ROWS if most <= n), None)
+    sizes = [(fixed_rows or max(c, 2)) if on else 0 for c, on in zip(counts, pack)]
+    if sizes == [c if on else 0 for c, on in zip(counts, pack)] and sum(sizes) == len(triples):
+        # Nothing to pad or leave out (the rule at large B): the run's own tensors.
+        pairs, z = triples[:, 1:], entries
+        live = torch.ones(len(triples), dtype=torch.bool, device=triples.device)
+    else:
+        device = triples.device
+        starts = torch.tensor([0, *sizes], device=device).cumsum(0)
+        firsts = torch.tensor([0, *counts], device=device).cumsum(0)
+        t = triples[:, 0]
+        on = torch.tensor(pack, device=device)[t]
+        # Row of triple i in the buffer: its step's start + its rank within the step.
+        dest = (starts[t] + torch.arange(len(t), device=device) - firsts[t])[on]
+        total = sum(sizes)
+        pairs = triples.new_zeros(total, 2).index_put_((dest,), triples[on, 1:])
+        live = torch.zeros(total, dtype=torch.bool, device=device).index_fill_(0, dest, True)
+        if entries is not None:
+            z = entries.new_zeros(total, entries.shape[1]).index_put_((dest,), entries[on])
+    buffers = [pairs.split(sizes), live.split(sizes)]
+    if entries is not None:
+        buffers.append(z.split(sizes))
     out: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []
-    for pairs, z, on in zip(per_step, per_step_z, pack):
-        if not on:
+    for step, packed in enumerate(pack):
+        if not packed:
             out.append((None, None, None))
             continue
-        if not fixed:
-            out.append((pairs, None, z))
-            continue
-        short = max(0, 2 - len(pairs))
-        live = torch.ones(len(pairs) + short, dtype=torch.bool, device=pairs.device)
-        if short:
-            live[len(pairs) :] = False
-            pairs = torch.cat((pairs, pairs.new_zeros(short, 2)))
-            z = None if z is None else torch.cat((z, z.new_zeros(short, z.shape[1])))
-        # N varies from step to step: one compiled step for every N ≥ 2 (torch.compile
-        # specialises sizes 0 and 1, hence the padding), not one per N.
-        for x in (pairs, live) + (() if z is None else (z,)):
-            torch._dynamo.mark_dynamic(x, 0)
-        out.append((pairs, live, z))
+        views = [parts[step] for parts in buffers]
+        if fixed_rows is None:
+            # One compiled step for every N ≥ 2, not one per N.
+            for x in views:
+                torch._dynamo.mark_dynamic(x, 0)
+        out.append((views[0], views[1], views[2] if entries is not None else None))
     return out
 
 
