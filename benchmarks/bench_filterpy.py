@@ -83,9 +83,14 @@ TOLERANCE = 1e-8
 COMPILED = ", compiled"
 COMPILED_BATCHES = (1, 64, 1024, 4096, 16384)
 CHECK_STEPS = 200
-# Rows with B·T or T at or above these run once after the warm-up, smaller ones best of 3.
+# Rows with B·T or T at or above these run at least one round after the warm-up, smaller
+# ones at least 3; then more rounds while the row's rounds have taken less than
+# ROUNDS_SECONDS, up to MAX_ROUNDS (a best of more rounds is less at the mercy of the
+# machine's slow minutes, for both filters alike).
 SINGLE_RUN_SIZE = 1024 * 100
 SINGLE_RUN_STEPS = 10000
+ROUNDS_SECONDS = 6.0
+MAX_ROUNDS = 15
 # The data arrays that filterpy_sequence takes, in its argument order.
 FILTER_INPUTS = ("controls", "meas_camera", "mask_camera", "initial_mean", "initial_cov")
 
@@ -340,27 +345,32 @@ def reset_peak_rss() -> bool:
 
 
 def alternating_best_times(
-    runs: tuple[Callable[[], object], Callable[[], object]], repeats: int
-) -> tuple[tuple[float, float], float]:
-    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call)``: a
-    warm-up call of each, then ``repeats`` rounds that call run 0 and run 1 in turn, so
-    that both bests come from the same minutes of a machine whose speed drifts (the
-    warm-up of a compiled filter includes its compilation)."""
+    runs: tuple[Callable[[], object], Callable[[], object]], min_rounds: int
+) -> tuple[tuple[float, float], float, int]:
+    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call, rounds)``:
+    a warm-up call of each, then rounds that call run 0 and run 1 in turn, so that both
+    bests come from the same minutes of a machine whose speed drifts (the warm-up of a
+    compiled filter includes its compilation): at least ``min_rounds``, then more while
+    the rounds have taken less than ``ROUNDS_SECONDS``, at most ``MAX_ROUNDS``."""
     warm_ups = []
     for run in runs:
         start = time.perf_counter()
         run()
         warm_ups.append(time.perf_counter() - start)
     best = [math.inf, math.inf]
-    for _ in range(repeats):
+    rounds, began = 0, time.perf_counter()
+    while rounds < min_rounds or (
+        rounds < MAX_ROUNDS and time.perf_counter() - began < ROUNDS_SECONDS
+    ):
         for i, run in enumerate(runs):
             start = time.perf_counter()
             run()
             best[i] = min(best[i], time.perf_counter() - start)
-    return (best[0], best[1]), warm_ups[0]
+        rounds += 1
+    return (best[0], best[1]), warm_ups[0], rounds
 
 
-def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int) -> dict:
+def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: int) -> dict:
     """One row (in a worker process): torchekf on all ``batch`` sequences, then filterpy
     on the first ``filterpy_count`` of the same data."""
     data, ekf = scenario_data(batch, steps)
@@ -377,8 +387,8 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
 
     reset = reset_peak_rss()
     before = rss_mib()
-    (seconds, fp_seconds), warm_up = alternating_best_times(
-        (torchekf_once, lambda: filterpy_batch(scenario, data, filterpy_count)), repeats
+    (seconds, fp_seconds), warm_up, rounds = alternating_best_times(
+        (torchekf_once, lambda: filterpy_batch(scenario, data, filterpy_count)), min_rounds
     )
     peak = peak_rss_mib()
     return {
@@ -387,6 +397,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
         "steps": steps,
         "seconds": seconds,
         "warm_up_seconds": warm_up,
+        "rounds": rounds,
         "rate": batch * steps / seconds,
         "peak_rss_mib": peak,
         "rss_before_mib": before,
@@ -398,9 +409,9 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, repeats: int
 
 def run_worker(mode: str, batch: int, steps: int, filterpy_count: int) -> dict:
     """Measure one row in a fresh subprocess and print it."""
-    repeats = 1 if batch * steps >= SINGLE_RUN_SIZE or steps >= SINGLE_RUN_STEPS else 3
+    min_rounds = 1 if batch * steps >= SINGLE_RUN_SIZE or steps >= SINGLE_RUN_STEPS else 3
     command = [sys.executable, __file__, "--worker", mode, str(batch), str(steps)]
-    command += [str(filterpy_count), str(repeats)]
+    command += [str(filterpy_count), str(min_rounds)]
     out = subprocess.run(command, capture_output=True, text=True)
     if out.returncode != 0:
         sys.exit(f"worker {mode} B={batch} T={steps} failed:\n{out.stderr}")
@@ -441,7 +452,7 @@ def plan(quick: bool) -> list[tuple[str, int, int]]:
     compiled = QUICK_BATCHES if quick else COMPILED_BATCHES
     rows += [("forward" + COMPILED, b, STEPS) for b in compiled]
     if not quick:
-        rows += [("forward" + COMPILED, 1, LONG_STEPS[0])]
+        rows += [("forward" + COMPILED, 1, t) for t in LONG_STEPS]
         rows += [("forward+backward" + COMPILED, b, STEPS) for b in (1024, 4096)]
     return rows
 
@@ -476,10 +487,12 @@ def report(
         f"min(B, {filterpy_sequences}) sequences of the row's data (fewer for long T), "
         "and it has no gradients, so its "
         "forward rate stands beside both modes. Rates are trajectory-steps/s (B·T / time); "
-        "ratio = torchekf rate / filterpy rate (> 1: torchekf is faster). Best of 3 runs "
-        f"(1 at B·T ≥ {SINGLE_RUN_SIZE} or T ≥ {SINGLE_RUN_STEPS}) after a warm-up run, "
-        "torchekf's and filterpy's runs alternating (both bests from the same minutes of "
-        "a machine whose speed drifts). RSS before: the worker process with the data "
+        "ratio = torchekf rate / filterpy rate (> 1: torchekf is faster). After a warm-up "
+        "run, rounds of one torchekf run and one filterpy run in turn (both bests from the "
+        "same minutes of a machine whose speed drifts): at least 3 (1 at B·T ≥ "
+        f"{SINGLE_RUN_SIZE} or T ≥ {SINGLE_RUN_STEPS}), then more while the rounds have "
+        f"taken less than {ROUNDS_SECONDS:g} s, at most {MAX_ROUNDS}; the times are the "
+        "best of the row's rounds. RSS before: the worker process with the data "
         "built, before the warm-up; peak RSS: its peak while both run (filterpy's "
         f"numpy arrays are small), data included, {memory}."
     )
@@ -498,21 +511,22 @@ def report(
             88,
         ),
         "",
-        "| mode | B | T | torchekf time (s) | warm-up (s) | torchekf traj-steps/s "
+        "| mode | B | T | rounds | torchekf time (s) | warm-up (s) | torchekf traj-steps/s "
         "| RSS before (MiB) | peak RSS (MiB) | filterpy sequences | filterpy traj-steps/s "
         "| ratio |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         head = f"| {r['mode']} | {r['batch']} | {r['steps']} |"
         if "seconds" not in r:
             lines.append(
                 f"{head} skipped: estimated peak {r['estimated_peak_mib'] / 1024:.1f} GiB "
-                f"> {limit_gib:g} GiB | | | | | | | |"
+                f"> {limit_gib:g} GiB | | | | | | | | |"
             )
             continue
         lines.append(
-            f"{head} {r['seconds']:.3f} | {r['warm_up_seconds']:.1f} | {r['rate']:.0f} | "
+            f"{head} {r['rounds']} | {r['seconds']:.3f} | {r['warm_up_seconds']:.1f} | "
+            f"{r['rate']:.0f} | "
             f"{r['rss_before_mib']:.0f} | "
             f"{r['peak_rss_mib']:.0f} | "
             f"{r['filterpy_sequences']} | {r['filterpy_rate']:.0f} | "
@@ -539,7 +553,7 @@ def report(
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0],
-        epilog="The full run is sized for about 12 minutes at most on 2 cores, --quick for one.",
+        epilog="The full run is sized for about 15 minutes at most on 2 cores, --quick for one.",
     )
     parser.add_argument(
         "--quick", action="store_true", help="development run: B = 1, 64 and T = 100 only"
