@@ -115,10 +115,9 @@ COMPILE_OPTIONS: dict[str, dict[str, object]] = {
 # sequences) pads every packed step to the first of these sizes that holds them, instead
 # of marking the row count N dynamic: such a step costs the call, not its rows, and a
 # dynamic N costs marks on every step's input and output rows, symbolic size guards and
-# size arithmetic in every call — B = 1 forward 1.5× faster — for at most three
-# compilations. Larger
-# runs keep a dynamic N (padding to a fixed size would add rows' work: B = 256 forward
-# 10 % slower).
+# size arithmetic in every call (B = 1 forward 1.5× faster with a fixed N), for at most
+# three compilations. Larger runs keep a dynamic N (padding to a fixed size would add
+# rows' work: B = 256 forward 10–16 % slower).
 FIXED_ROWS = (8, 16, 32)
 
 # How many compilations of the filter's step one process keeps. torch.compile keeps them
