@@ -65,7 +65,7 @@ def test_host_reads_do_not_grow_with_the_number_of_steps(variant, form):
 def test_step_is_one_graph_for_torch_compile(variant, form):
     """Dynamo traces the lean step whole: no graph break, so ``compile_step`` compiles
     every operation of a step into one graph (the information form's step packed, with
-    ``compile_step``'s padding and dynamic row count; the covariance form's padded)."""
+    ``compile_step``'s padding to a fixed row count; the covariance form's padded)."""
     ekf = VARIANTS[variant]()
     data = camera_data(ekf, 3, 2)
     order = ("camera",)
@@ -123,8 +123,9 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
         monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
     ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
-    rows = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))
-    assert len(set(rows.tolist())) >= 3  # the steps' N differ
+    per_step = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))
+    assert len(set(per_step.tolist())) >= 3  # the steps' N differ
+    assert rows == "dynamic" or int(per_step.max()) <= filter_module.FIXED_ROWS[-1]
     outputs, grads = [], []
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     for compiled in (False, True):

@@ -207,6 +207,33 @@ def test_packed_blocks_lists_each_steps_measured_pairs_and_pads_for_compile(samp
     assert packed_blocks(present, [False] * 6) == [(None, None)] * 6
 
 
+@pytest.mark.parametrize("samples", [2, 40])
+def test_a_run_without_padding_has_the_padded_runs_layout(samples):
+    """Every packed step with at least 2 rows (for 2 samples exactly the fixed N of 8,
+    for 40 past FIXED_ROWS): the run's own rows, unpadded and all live, in the layout of
+    a run that pads a 1-row step (``nonzero``'s triples are column-major: views of them
+    would compile another graph per layout and per run length)."""
+    gen = torch.Generator().manual_seed(3)
+    if samples == 2:
+        present = torch.ones(samples, 5, 4, dtype=torch.bool)
+    else:
+        present = torch.rand(samples, 5, 4, generator=gen) < 0.5
+    pack = [True] * 5
+    counts = present.sum((0, 2)).tolist()
+    assert min(counts) >= 2 and (set(counts) == {8} if samples == 2 else min(counts) > 32)
+    fixed = packed_blocks(present, pack, fixed=True)
+    other = present.clone()
+    other[:, 0] = False
+    other[0, 0, 0] = True  # a step with one row: padded
+    padded = packed_blocks(other, pack, fixed=True)
+    assert not padded[0][1].all()
+    for t, (blocks, live) in enumerate(fixed):
+        assert torch.equal(blocks, torch.nonzero(present[:, t])) and live.all()
+        assert blocks.stride() == (2, 1) == padded[t][0].stride()
+    with pytest.raises(ValueError, match=r"pack must have one entry per step.*\(2, 5, 4\).*got 4"):
+        packed_blocks(present[:2], pack[:4], fixed=True)
+
+
 def test_the_schedules_rows_are_each_steps_measurements_padded_with_zeros():
     """The compiled schedule's z rows: each step's measured blocks' z in the order of its
     pairs, zeros in the padding rows, for a run padded to a fixed N (one sample) and one

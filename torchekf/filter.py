@@ -334,8 +334,9 @@ def update(
             ``form``: the listed blocks must be measured (finite); a row's own validity
             (e.g. in front of the camera) still applies. The result is that of the
             padded update. None: padded.
-        live: with ``blocks``, bool ``(N,)``: false for padding rows (at least 2 rows for
-            ``torch.compile``), which change nothing; None: all live.
+        live: with ``blocks``, bool ``(N,)``: false for padding rows (the filter's
+            ``compile_step`` pads to a fixed N of ``FIXED_ROWS`` or to at least 2 rows),
+            which change nothing; None: all live.
         block_measurements: with ``blocks``, the listed blocks' z ``(N, m)``, gathered
             by the caller (the filter gathers a whole run's once, before its time loop:
             one pass over z instead of a scattered read at every step); None: gathered
@@ -466,16 +467,21 @@ def packed_blocks(
 
     Args:
         present: the measured blocks ``(B, T, K)``.
-        pack: per step, whether it runs packed.
+        pack: per step (T entries), whether it runs packed.
         fixed: for ``torch.compile``: pad every packed step (live false) to the fixed N
             of ``FIXED_ROWS`` that holds the run's most rows, or, past those, to at least
             2 rows and mark N dynamic, so that one compiled step serves every step.
 
     Returns:
         Per step t: ``(blocks (N_t, 2), live (N_t,) or None)``, the (sample, block) pairs
-        measured at t in sample order (:func:`update`'s ``blocks``); ``(None, None)``
-        where the step is not packed.
+        measured at t in sample order (:func:`update`'s ``blocks``), padding rows (0, 0)
+        after them; ``(None, None)`` where the step is not packed.
     """
+    if len(pack) != present.shape[1]:
+        raise ValueError(
+            f"pack must have one entry per step of present (B, T, K) = {tuple(present.shape)}, "
+            f"got {len(pack)}"
+        )
     steps = _packed_steps(torch.nonzero(present.transpose(0, 1)), None, pack, fixed)
     return [(blocks, live) for blocks, live, _ in steps]
 
@@ -506,23 +512,31 @@ def _packed_steps(
     most = max(c for c, on in zip(counts, pack) if on)
     fixed_rows = next((n for n in FIXED_ROWS if most <= n), None)
     sizes = [(fixed_rows or max(c, 2)) if on else 0 for c, on in zip(counts, pack)]
-    if sizes == [c if on else 0 for c, on in zip(counts, pack)] and sum(sizes) == len(triples):
-        # Nothing to pad or leave out (the rule at large B): the run's own tensors.
-        pairs, z = triples[:, 1:], entries
+    covered = sum(c for c, on in zip(counts, pack) if on) == len(triples)
+    if covered and sizes == [c if on else 0 for c, on in zip(counts, pack)]:
+        # Nothing to pad or leave out (the rule at large B): the run's own rows. nonzero's
+        # triples are column-major (strides (1, P)): the copy has the padded buffers'
+        # layout, one compiled graph for both and for every P, not one per layout or P.
+        pairs, z = triples[:, 1:].contiguous(), entries
         live = torch.ones(len(triples), dtype=torch.bool, device=triples.device)
     else:
         device = triples.device
         starts = torch.tensor([0, *sizes], device=device).cumsum(0)
         firsts = torch.tensor([0, *counts], device=device).cumsum(0)
         t = triples[:, 0]
-        on = torch.tensor(pack, device=device)[t]
         # Row of triple i in the buffer: its step's start + its rank within the step.
-        dest = (starts[t] + torch.arange(len(t), device=device) - firsts[t])[on]
+        dest = starts[t] + torch.arange(len(t), device=device) - firsts[t]
+        src, src_z = triples[:, 1:], entries
+        if not covered:
+            # Some measured steps run padded: their triples are left out (one index).
+            keep = torch.tensor(pack, device=device)[t].nonzero().squeeze(1)
+            dest, src = dest[keep], src[keep]
+            src_z = None if entries is None else entries[keep]
         total = sum(sizes)
-        pairs = triples.new_zeros(total, 2).index_put_((dest,), triples[on, 1:])
+        pairs = triples.new_zeros(total, 2).index_put_((dest,), src)
         live = torch.zeros(total, dtype=torch.bool, device=device).index_fill_(0, dest, True)
         if entries is not None:
-            z = entries.new_zeros(total, entries.shape[1]).index_put_((dest,), entries[on])
+            z = entries.new_zeros(total, entries.shape[1]).index_put_((dest,), src_z)
     buffers = [pairs.split(sizes), live.split(sizes)]
     if entries is not None:
         buffers.append(z.split(sizes))
@@ -1470,9 +1484,10 @@ class ExtendedKalmanFilter(nn.Module):
             schedule = SensorSchedule(list(kept), list(blocks), list(live), list(rows))
             if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
                 schedule.triples = triples
-                if self.compile_step:
-                    # Only compile_step pads, and then every packed step has live flags.
-                    schedule.real = torch.cat([flags for flags in live if flags is not None])
+                flags = [f for f in live if f is not None]
+                if flags and sum(len(f) for f in flags) != len(triples):
+                    # Padding rows (only compile_step pads): the real ones are marked live.
+                    schedule.real = torch.cat(flags)
             schedules[name] = schedule
         return schedules
 
