@@ -292,6 +292,30 @@ def test_the_filter_compiles_its_step_past_dynamos_own_limit():
     assert torch._dynamo.config.recompile_limit == 1  # dynamo's own setting is left alone
 
 
+def test_each_batch_size_compiles_its_own_static_step(monkeypatch):
+    """Static shapes, as ``dynamic=False`` would give, from the filter's compile settings
+    (entered once per run, not patched around every call): every batch size compiles
+    its own graphs. With dynamo's default the batch size would turn dynamic at its first
+    change and a third size would reuse those graphs. (One sequence repeated, so that
+    K' is the same at every B; N dynamic, so that only B can change the graphs.)"""
+    monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
+    ekf = camera_filter()
+    ekf.compile_step = True
+    one = camera_data(ekf, 1, 4)
+    added = []
+    with torch.no_grad():
+        for batch in (2, 3, 4):
+            data = {
+                k: v.repeat(batch, *[1] * (v.dim() - 1)) if torch.is_tensor(v) and v.dim() else v
+                for k, v in one.items()
+            }
+            graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+            run_camera(ekf, data)
+            added.append(torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs)
+    assert added[0] > 0 and added == [added[0]] * 3, added
+    assert torch._dynamo.config.automatic_dynamic_shapes  # dynamo's own setting is left alone
+
+
 @torch._dynamo.config.patch(recompile_limit=1)
 def test_a_checkpointed_compiled_unroll_compiles_its_recomputation_too():
     """``checkpoint_every`` with ``compile_step``: the chunks' forward passes (without

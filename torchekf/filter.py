@@ -89,22 +89,23 @@ GATE_MODES = ("reject", "huber")
 GATE_STATISTICS = ("predicted", "leave_one_out")
 
 # The compiled step's inductor options, by batch regime (each batch size is its own
-# compilation anyway: ``dynamic=False``). Up to a few hundred sequences a step costs
-# mostly the generated Python wrapper's per-call work, one allocation per intermediate
-# buffer and a size check per input: pointwise concatenation fuses the stacks that the
-# entry-by-entry small-matrix code builds into the kernels (B = 1 on the default camera
-# scenario: 39 buffers instead of ≈ 150, 87 µs per step instead of 149; the default
-# training step, B = 256: 0.26 s instead of 0.29 s). With more sequences the same
-# fusion recomputes those entries in every consumer of a stack (B = 4096: forward 2 %
-# and forward+backward 11 % slower; B = 1024: forward 10 % faster, forward+backward the
-# same), so it is left to inductor's heuristics from B = 257 on: one regime for the
-# large batches, whose cost then grows linearly in B. The size checks repeat what
-# torch.compile's guards already checked. Both regimes compile scalar C++
-# (``cpp.simdlen`` 1: no SIMD): the step's loops gather packed rows by index and run
-# d, m ≤ 8 small-matrix algebra entry by entry, which inductor's vectorised code does no
-# faster (2-core AVX2 machine: forward B = 1, 64, 1024, 4096 the same or up to 6 %
-# faster without, forward+backward B = 4096 1.5× faster, float32 forward B = 4096 1.3×)
-# and compiles in a third less time (the default training step: 26 s instead of 37 s).
+# compilation anyway: static shapes, see compile_settings). Up to a few hundred
+# sequences a step costs mostly the generated Python wrapper's per-call work, one
+# allocation per intermediate buffer and a size check per input: pointwise concatenation
+# fuses the stacks that the entry-by-entry small-matrix code builds into the kernels
+# (B = 1 on the default camera scenario: 39 buffers instead of ≈ 150, 87 µs per step
+# instead of 149; the default training step, B = 256: 0.26 s instead of 0.29 s). With
+# more sequences the same fusion recomputes those entries in every consumer of a stack
+# (B = 4096: forward 2 % and forward+backward 11 % slower; B = 1024: forward 10 %
+# faster, forward+backward the same), so it is left to inductor's heuristics from
+# B = 257 on: one regime for the large batches, whose cost then grows linearly in B. The
+# size checks repeat what torch.compile's guards already checked. Both regimes compile
+# scalar C++ (``cpp.simdlen`` 1: no SIMD): the step's loops gather packed rows by index
+# and run d, m ≤ 8 small-matrix algebra entry by entry, which inductor's vectorised code
+# does no faster (2-core AVX2 machine: forward B = 1, 64, 1024, 4096 the same or up to
+# 6 % faster without, forward+backward B = 4096 1.5× faster, float32 forward B = 4096
+# 1.3×) and compiles in a third less time (the default training step: 26 s instead of
+# 37 s).
 FEW_SEQUENCES = 256
 COMPILE_OPTIONS: dict[str, dict[str, object]] = {
     "few": {"force_pointwise_cat": True, "size_asserts": False, "cpp.simdlen": 1},
@@ -144,6 +145,9 @@ def compile_settings() -> Iterator[None]:
 
     - ``COMPILE_LIMIT`` compilations of the step instead of dynamo's 8, and a hit limit
       raised (the step warns and runs uncompiled) instead of logged.
+    - Static shapes (what ``torch.compile(dynamic=False)`` sets, but patched around
+      every call of the compiled step, ≈ 5 % of a B = 1 step): each batch size its own
+      compilation, a dynamic size only where marked (the packed rows of large runs).
     - No duck sizing: with it, sizes and storage offsets that happen to be equal at the
       first compilation become guards. A packed step's rows are views into the run's
       rows, at an offset that a dynamic row count makes symbolic, and the first compiled
@@ -160,7 +164,10 @@ def compile_settings() -> Iterator[None]:
     try:
         with (
             torch._dynamo.config.patch(
-                recompile_limit=COMPILE_LIMIT, fail_on_recompile_limit_hit=True
+                recompile_limit=COMPILE_LIMIT,
+                fail_on_recompile_limit_hit=True,
+                automatic_dynamic_shapes=False,
+                assume_static_by_default=True,
             ),
             torch.fx.experimental._config.patch(use_duck_shape=False),
         ):
@@ -1303,8 +1310,10 @@ class ExtendedKalmanFilter(nn.Module):
                 message=r"`torch\._prims_common\.check` is deprecated",
                 category=FutureWarning,
             )
+            # Static shapes from compile_settings (entered once per run of steps), not
+            # dynamic=False, which patches dynamo's config around every call.
             self._compiled = {
-                regime: torch.compile(self._step, dynamic=False, options=options)
+                regime: torch.compile(self._step, options=options)
                 for regime, options in COMPILE_OPTIONS.items()
             }
 
