@@ -1530,27 +1530,50 @@ class ExtendedKalmanFilter(nn.Module):
             # (an expanded initial_cov would be a second graph).
             initial_mean, initial_cov = initial_mean.contiguous(), initial_cov.contiguous()
         num_sensors = len(order)
+        steps = controls.shape[1]
+
+        def at_each_step(per_sensor: list) -> list[tuple]:
+            """Per step, the sensors' entries: [sensor][t] → [t][sensor]."""
+            return list(zip(*per_sensor)) if per_sensor else [()] * steps
+
+        # The steps' arguments built once, before the loop, by unbind and zip (C loops)
+        # rather than by indexing and a generator per step: a B = 1 step costs ≈ 100 µs,
+        # of which these took several. A run without gradients reads its controls and
+        # measurements here too; a checkpointed chunk's steps read them from the chunk's
+        # inputs (detached copies) and index those.
+        fields = ("kept", "blocks", "live", "rows")
+        schedule_at = list(zip(*(at_each_step([getattr(s, f) for s in plan]) for f in fields)))
+        masks_at = at_each_step(
+            [masks[name].unbind(1) if name in masks else [None] * steps for name in order]
+        )
+        inputs_at = None
+        if not recording:
+            inputs_at = list(
+                zip(controls.unbind(1), at_each_step([measurements[n].unbind(1) for n in order]))
+            )
 
         def step(
             t: int, carry: tuple[Tensor, ...], inputs: tuple[Tensor, ...]
         ) -> tuple[tuple[Tensor, ...], tuple]:
             q, u, *rest = inputs
             chol_rs, zs = tuple(rest[:num_sensors]), rest[num_sensors:]
+            u_t, z_t = inputs_at[t] if inputs_at else (u[:, t], tuple(z[:, t] for z in zs))
+            kept_t, blocks_t, live_t, rows_t = schedule_at[t]
             # With gradients recorded the first step runs eager: its belief does not
             # require grad where the later ones do, a second compiled graph for one step.
             out = (step_fn if t > 0 or not recording else self._step)(
                 *carry,
-                u[:, t],
-                tuple(z[:, t] for z in zs),
-                tuple(masks[name][:, t] if name in masks else None for name in order),
+                u_t,
+                z_t,
+                masks_at[t],
                 q,
                 chol_rs,
                 dt,
                 order,
-                tuple(s.kept[t] for s in plan),
-                tuple(s.blocks[t] for s in plan),
-                tuple(s.live[t] for s in plan),
-                tuple(s.rows[t] for s in plan),
+                kept_t,
+                blocks_t,
+                live_t,
+                rows_t,
                 by_row,
                 return_innovations,
                 update_form,
