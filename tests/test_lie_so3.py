@@ -98,11 +98,30 @@ def test_hat_is_cross_product_and_vee_inverts(phi, p):
     torch.testing.assert_close(W, -W.transpose(-1, -2), rtol=0, atol=0)
 
 
+def series_expm(a: torch.Tensor) -> torch.Tensor:
+    """exp(A) of ``(*B, n, n)`` by scaling and squaring the power series: A / 2^s with
+    ‖A / 2^s‖_max ≤ 1/4, Σ_{k ≤ 20} (A / 2^s)^k / k! (truncation < 1e-20), then squared s
+    times. The reference, because ``torch.linalg.matrix_exp`` itself is off by up to
+    2e-10 in float64 at some small angles (|φ| = 0.0469 about x: 1.8e-10, where this
+    series and the closed form cos / sin agree to rounding)."""
+    norm = float(a.abs().amax()) if a.numel() else 0.0
+    s = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
+    x = a / 2.0**s
+    term = torch.eye(a.shape[-1], dtype=a.dtype).expand_as(a)
+    total = term
+    for k in range(1, 21):
+        term = term @ x / k
+        total = total + term
+    for _ in range(s):
+        total = total @ total
+    return total
+
+
 @PROP
 @given(any_phi)
 def test_exp_matches_matrix_exponential(phi):
     R = so3.exp(phi)
-    torch.testing.assert_close(R, torch.linalg.matrix_exp(so3.hat(phi)), rtol=0, atol=TOL)
+    torch.testing.assert_close(R, series_expm(so3.hat(phi)), rtol=0, atol=TOL)
     torch.testing.assert_close(R.transpose(-1, -2) @ R, eye().expand_as(R), rtol=0, atol=TOL)
     torch.testing.assert_close(torch.linalg.det(R), torch.ones(phi.shape[:-1], dtype=D))
 
