@@ -368,3 +368,30 @@ def test_a_compiled_config_holds_no_zero_dim_buffer(config):
     buffers = list(ekf.named_buffers())
     assert any(name.endswith("skew_offset") for name, _ in buffers)
     assert [name for name, t in buffers if t.dim() == 0] == []
+
+
+def test_the_scalar_step_compiles_without_probing_simd_and_leaves_inductors_probe_alone(
+    monkeypatch,
+):
+    """The step compiles scalar C++ (``cpp.simdlen`` 1), so inductor's SIMD probe — a
+    library built and loaded per instruction set, ≈ 11 s with a cold compile cache — is
+    not run for it (``cpp.vec_isa_ok`` False), and inductor's per-process list of SIMD
+    sets is not left empty by it: a later compilation elsewhere probes as usual."""
+    from torch._inductor import cpu_vec_isa
+
+    builds = []
+
+    def probe(isa, code: str) -> bool:
+        builds.append(str(isa))
+        return False
+
+    monkeypatch.setattr(cpu_vec_isa.VecISA, "check_build", probe)
+    cpu_vec_isa.valid_vec_isa_list.cache_clear()
+    ekf = camera_filter()
+    ekf.compile_step = True
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    with torch.no_grad():
+        run_camera(ekf, camera_data(ekf, 5, 4, seed=9))
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > graphs  # it compiled
+    assert builds == []
+    assert cpu_vec_isa.valid_vec_isa_list.cache_info().currsize == 0
