@@ -550,9 +550,11 @@ def _packed_steps(
     covered = sum(c for c, on in zip(counts, pack) if on) == len(triples)
     if covered and sizes == [c if on else 0 for c, on in zip(counts, pack)]:
         # Nothing to pad or leave out (the rule at large B): the run's own rows. nonzero's
-        # triples are column-major (strides (1, P)): the copy has the padded buffers'
-        # layout, one compiled graph for both and for every P, not one per layout or P.
-        pairs, z = triples[:, 1:].contiguous(), entries
+        # triples are column-major (strides (1, P)): a row-major copy has the padded
+        # buffers' layout, one compiled graph for both and for every P, not one per layout
+        # or P. Stacked from the two columns: 4× faster than a strided copy (`contiguous`;
+        # 2.3 against 10.0 ms at B = 4096, T = 100, 60 landmarks).
+        pairs, z = torch.stack((triples[:, 1], triples[:, 2]), 1), entries
         live = torch.ones(len(triples), dtype=torch.bool, device=triples.device)
     else:
         device = triples.device
@@ -1530,10 +1532,9 @@ class ExtendedKalmanFilter(nn.Module):
             if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
                 schedule.triples = triples
                 flags = [f for f in live if f is not None]
-                real = torch.cat(flags) if flags else None
-                if real is not None and len(real) != len(triples):
+                if flags and sum(f.shape[0] for f in flags) != len(triples):
                     # Padding rows (only compile_step pads): the real ones are marked live.
-                    schedule.real = real
+                    schedule.real = torch.cat(flags)
             schedules[name] = schedule
         return schedules
 
