@@ -37,7 +37,10 @@ worker subprocess per row so that the peak RSS is the row's own. Each torchekf r
 forward (``torch.no_grad``) or forward+backward (log-likelihood summed, ``backward``),
 eager or with the filter's ``compile_step`` ("compiled" rows; the compilation is in the
 warm-up run, whose time is reported too); filterpy has no gradients, so its forward
-rate stands beside all of them.
+rate stands beside all of them. The scaling ratio time(B = 4096) / time(B = 1024) is
+given from those rows and, measured again with the two batch sizes alternating in one
+worker process (the smaller run on the first 1024 of the larger run's sequences), from
+the same minutes of the machine.
 
     python benchmarks/bench_filterpy.py [--quick] [--write] [--max-peak-gib 16]
         [--filterpy-sequences 16] [--check-sequences 4]
@@ -91,6 +94,8 @@ SINGLE_RUN_SIZE = 1024 * 100
 SINGLE_RUN_STEPS = 10000
 ROUNDS_SECONDS = 6.0
 MAX_ROUNDS = 15
+# The scaling ratio's two batch sizes, run alternating in one process.
+SCALING_BATCHES = (1024, 4096)
 # The data arrays that filterpy_sequence takes, in its argument order.
 FILTER_INPUTS = ("controls", "meas_camera", "mask_camera", "initial_mean", "initial_cov")
 
@@ -407,6 +412,52 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
     }
 
 
+def measure_scaling(mode: str) -> dict:
+    """time(B = 4096) / time(B = 1024) at T = 100 for ``mode``, the two runs alternating
+    in one process (in a worker): the B = 1024 run filters the first 1024 of the B = 4096
+    run's sequences, so that both bests come from the same minutes (rows measured in
+    separate processes minutes apart differ by the machine's drift, ±30 % here)."""
+    small_batch, batch = SCALING_BATCHES
+    data, ekf = scenario_data(batch, STEPS)
+    small = {k: v[:small_batch] if v.dim() else v for k, v in data.items()}
+    ekf.compile_step = mode.endswith(COMPILED)
+
+    def once(inputs: dict[str, torch.Tensor]) -> None:
+        if mode.split(",")[0] == "forward":
+            with torch.no_grad():
+                run_on_data(ekf, inputs, return_innovations=False)
+        else:
+            ekf.zero_grad()
+            run_on_data(ekf, inputs, return_innovations=False).log_likelihood.sum().backward()
+
+    (large, little), _, rounds = alternating_best_times(
+        (lambda: once(data), lambda: once(small)), min_rounds=3
+    )
+    return {
+        "mode": mode,
+        "seconds": {str(batch): large, str(small_batch): little},
+        "ratio": large / little,
+        "rounds": rounds,
+    }
+
+
+def run_scaling_worker(mode: str) -> dict:
+    """:func:`measure_scaling` in a fresh subprocess; prints and returns it."""
+    command = [sys.executable, __file__, "--scaling-worker", mode]
+    out = subprocess.run(command, capture_output=True, text=True)
+    if out.returncode != 0:
+        sys.exit(f"scaling worker {mode} failed:\n{out.stderr}")
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    small_batch, batch = SCALING_BATCHES
+    print(
+        f"scaling, {mode:26s} alternating: B={batch} {row['seconds'][str(batch)]:.3f} s, "
+        f"B={small_batch} {row['seconds'][str(small_batch)]:.3f} s, ratio {row['ratio']:.2f} "
+        f"({row['rounds']} rounds)",
+        flush=True,
+    )
+    return row
+
+
 def run_worker(mode: str, batch: int, steps: int, filterpy_count: int) -> dict:
     """Measure one row in a fresh subprocess and print it."""
     min_rounds = 1 if batch * steps >= SINGLE_RUN_SIZE or steps >= SINGLE_RUN_STEPS else 3
@@ -466,7 +517,12 @@ def scaling(rows: list[dict], mode: str) -> str:
 
 
 def report(
-    rows: list[dict], check: dict, command: str, limit_gib: float, filterpy_sequences: int
+    rows: list[dict],
+    check: dict,
+    command: str,
+    limit_gib: float,
+    filterpy_sequences: int,
+    alternating: list[dict],
 ) -> str:
     """The results as Markdown."""
     info = machine_info()
@@ -538,8 +594,24 @@ def report(
         f"forward {scaling(rows, 'forward')}, forward+backward "
         f"{scaling(rows, 'forward+backward')}; compiled: forward "
         f"{scaling(rows, 'forward' + COMPILED)}, forward+backward "
-        f"{scaling(rows, 'forward+backward' + COMPILED)}.",
+        f"{scaling(rows, 'forward+backward' + COMPILED)} (from the rows above, each measured "
+        "in its own process).",
         "",
+        *(
+            [
+                textwrap.fill(
+                    "The same ratio with the two batch sizes run alternating in one process "
+                    "(the B = 1024 run on the first 1024 of the B = 4096 run's sequences; "
+                    "best of each): "
+                    + "; ".join(f"{r['mode']}: {r['ratio']:.2f}" for r in alternating)
+                    + ".",
+                    88,
+                ),
+                "",
+            ]
+            if alternating
+            else []
+        ),
         textwrap.fill(
             "Compiled rows: the filter's `compile_step` (`torch.compile` of one time step); "
             "the warm-up run includes the compilation (with torch's on-disk compile cache "
@@ -586,10 +658,14 @@ def main() -> None:
     parser.add_argument(
         "--worker", nargs=5, metavar=("MODE", "B", "T", "N", "R"), help=argparse.SUPPRESS
     )
+    parser.add_argument("--scaling-worker", metavar="MODE", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         mode, *sizes = args.worker
         print(json.dumps(measure(mode, *(int(s) for s in sizes))))
+        return
+    if args.scaling_worker:
+        print(json.dumps(measure_scaling(args.scaling_worker)))
         return
 
     check = check_agreement(args.check_sequences, CHECK_STEPS)
@@ -620,8 +696,12 @@ def main() -> None:
         count = min(batch, max(1, args.filterpy_sequences * STEPS // steps))
         rows.append(run_worker(mode, batch, steps, count))
 
+    alternating = []
+    if not args.quick:
+        modes = ("forward", "forward+backward")
+        alternating = [run_scaling_worker(m) for m in (*modes, *(m + COMPILED for m in modes))]
     command = " ".join(["python benchmarks/bench_filterpy.py", *sys.argv[1:]])
-    text = report(rows, check, command, args.max_peak_gib, args.filterpy_sequences)
+    text = report(rows, check, command, args.max_peak_gib, args.filterpy_sequences, alternating)
     print()
     print(text)
     if args.write:
