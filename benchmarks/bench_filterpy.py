@@ -375,6 +375,17 @@ def alternating_best_times(
     return (best[0], best[1]), warm_ups[0], rounds
 
 
+def torchekf_run(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
+    """One run of ``mode``'s kind: forward without gradients, or forward+backward
+    (log-likelihood summed, ``backward``)."""
+    if mode.split(",")[0] == "forward":
+        with torch.no_grad():
+            run_on_data(ekf, data, return_innovations=False)
+    else:
+        ekf.zero_grad()
+        run_on_data(ekf, data, return_innovations=False).log_likelihood.sum().backward()
+
+
 def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: int) -> dict:
     """One row (in a worker process): torchekf on all ``batch`` sequences, then filterpy
     on the first ``filterpy_count`` of the same data."""
@@ -383,12 +394,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
     ekf.compile_step = mode.endswith(COMPILED)
 
     def torchekf_once() -> None:
-        if mode.split(",")[0] == "forward":
-            with torch.no_grad():
-                run_on_data(ekf, data, return_innovations=False)
-        else:
-            ekf.zero_grad()
-            run_on_data(ekf, data, return_innovations=False).log_likelihood.sum().backward()
+        torchekf_run(ekf, data, mode)
 
     reset = reset_peak_rss()
     before = rss_mib()
@@ -421,17 +427,9 @@ def measure_scaling(mode: str) -> dict:
     data, ekf = scenario_data(batch, STEPS)
     small = {k: v[:small_batch] if v.dim() else v for k, v in data.items()}
     ekf.compile_step = mode.endswith(COMPILED)
-
-    def once(inputs: dict[str, torch.Tensor]) -> None:
-        if mode.split(",")[0] == "forward":
-            with torch.no_grad():
-                run_on_data(ekf, inputs, return_innovations=False)
-        else:
-            ekf.zero_grad()
-            run_on_data(ekf, inputs, return_innovations=False).log_likelihood.sum().backward()
-
     (large, little), _, rounds = alternating_best_times(
-        (lambda: once(data), lambda: once(small)), min_rounds=3
+        (lambda: torchekf_run(ekf, data, mode), lambda: torchekf_run(ekf, small, mode)),
+        min_rounds=3,
     )
     return {
         "mode": mode,
