@@ -393,13 +393,14 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
     scenario = CameraScenario.from_filter(ekf, float(data["dt"]))
     ekf.compile_step = mode.endswith(COMPILED)
 
-    def torchekf_once() -> None:
-        torchekf_run(ekf, data, mode)
-
     reset = reset_peak_rss()
     before = rss_mib()
     (seconds, fp_seconds), warm_up, rounds = alternating_best_times(
-        (torchekf_once, lambda: filterpy_batch(scenario, data, filterpy_count)), min_rounds
+        (
+            lambda: torchekf_run(ekf, data, mode),
+            lambda: filterpy_batch(scenario, data, filterpy_count),
+        ),
+        min_rounds,
     )
     peak = peak_rss_mib()
     return {
@@ -439,13 +440,18 @@ def measure_scaling(mode: str) -> dict:
     }
 
 
+def in_worker(args: list[str], what: str) -> dict:
+    """This script run with ``args`` in a fresh subprocess (its own peak RSS and compile
+    state); returns the JSON dict it prints last, or exits naming ``what`` failed."""
+    out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
+    if out.returncode != 0:
+        sys.exit(f"worker {what} failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def run_scaling_worker(mode: str) -> dict:
     """:func:`measure_scaling` in a fresh subprocess; prints and returns it."""
-    command = [sys.executable, __file__, "--scaling-worker", mode]
-    out = subprocess.run(command, capture_output=True, text=True)
-    if out.returncode != 0:
-        sys.exit(f"scaling worker {mode} failed:\n{out.stderr}")
-    row = json.loads(out.stdout.strip().splitlines()[-1])
+    row = in_worker(["--scaling-worker", mode], f"scaling {mode}")
     small_batch, batch = SCALING_BATCHES
     print(
         f"scaling, {mode:26s} alternating: B={batch} {row['seconds'][str(batch)]:.3f} s, "
@@ -459,12 +465,8 @@ def run_scaling_worker(mode: str) -> dict:
 def run_worker(mode: str, batch: int, steps: int, filterpy_count: int) -> dict:
     """Measure one row in a fresh subprocess and print it."""
     min_rounds = 1 if batch * steps >= SINGLE_RUN_SIZE or steps >= SINGLE_RUN_STEPS else 3
-    command = [sys.executable, __file__, "--worker", mode, str(batch), str(steps)]
-    command += [str(filterpy_count), str(min_rounds)]
-    out = subprocess.run(command, capture_output=True, text=True)
-    if out.returncode != 0:
-        sys.exit(f"worker {mode} B={batch} T={steps} failed:\n{out.stderr}")
-    row = json.loads(out.stdout.strip().splitlines()[-1])
+    sizes = [str(batch), str(steps), str(filterpy_count), str(min_rounds)]
+    row = in_worker(["--worker", mode, *sizes], f"{mode} B={batch} T={steps}")
     print(
         f"{mode:26s} B={batch:5d} T={steps:5d}  torchekf {row['seconds']:8.3f} s "
         f"(warm-up {row['warm_up_seconds']:6.1f} s) "
@@ -595,21 +597,19 @@ def report(
         f"{scaling(rows, 'forward+backward' + COMPILED)} (from the rows above, each measured "
         "in its own process).",
         "",
-        *(
-            [
-                textwrap.fill(
-                    "The same ratio with the two batch sizes run alternating in one process "
-                    "(the B = 1024 run on the first 1024 of the B = 4096 run's sequences; "
-                    "best of each): "
-                    + "; ".join(f"{r['mode']}: {r['ratio']:.2f}" for r in alternating)
-                    + ".",
-                    88,
-                ),
-                "",
-            ]
-            if alternating
-            else []
-        ),
+    ]
+    if alternating:
+        ratios = "; ".join(f"{r['mode']}: {r['ratio']:.2f}" for r in alternating)
+        lines += [
+            textwrap.fill(
+                "The same ratio with the two batch sizes run alternating in one process "
+                "(the B = 1024 run on the first 1024 of the B = 4096 run's sequences; "
+                f"best of each): {ratios}.",
+                88,
+            ),
+            "",
+        ]
+    lines += [
         textwrap.fill(
             "Compiled rows: the filter's `compile_step` (`torch.compile` of one time step); "
             "the warm-up run includes the compilation (with torch's on-disk compile cache "

@@ -108,7 +108,7 @@ GATE_STATISTICS = ("predicted", "leave_one_out")
 # 1.3×) and compiles in a third less time (the default training step: 26 s instead of
 # 37 s). ``cpp.vec_isa_ok`` False tells inductor so: otherwise, with a cold compile cache,
 # it first builds and loads a probe library for every SIMD instruction set the CPU
-# reports (≈ 11 s on this 2-core machine, a sixth of the default fit) to pick an
+# reports (≈ 11 s on this 2-core machine, a tenth of a cold default fit) to pick an
 # instruction set that scalar code does not use. The generated code is the same.
 FEW_SEQUENCES = 256
 _SCALAR = {"cpp.simdlen": 1, "cpp.vec_isa_ok": False}
