@@ -91,6 +91,7 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
         (plan.blocks[0],),
         (plan.live[0],),
         (plan.rows[0],),
+        (plan.slots[0],),
         (plan.triples is not None,),
         True,
         form,

@@ -247,9 +247,9 @@ def test_the_schedules_rows_are_each_steps_measurements_padded_with_zeros():
         pack = [True, True, False, True, True]
         triples, entries = core.measured_rows(z, mask)
         steps = core._packed_steps(triples, entries, pack, fixed=True)
-        for t, (blocks, live, rows) in enumerate(steps):
+        for t, (blocks, live, rows, slots) in enumerate(steps):
             if not pack[t]:
-                assert blocks is None and live is None and rows is None
+                assert blocks is None and live is None and rows is None and slots is None
                 continue
             b, k = blocks[live].unbind(-1)
             assert torch.equal(blocks[live], torch.nonzero(mask[:, t]))
@@ -351,3 +351,65 @@ def test_bad_blocks_and_live_are_named():
         update(*args, blocks=blocks, live=torch.ones(3, dtype=torch.bool))
     with pytest.raises(TypeError, match="live must be a bool tensor, got torch.int64"):
         update(*args, blocks=blocks, live=torch.ones(len(blocks), dtype=torch.long))
+
+
+def test_compiled_slot_sums_are_the_scatter_add_and_what_compiled_code_runs():
+    """BlockRows with slots: compiled, each row goes to its own slot of a (B, S) buffer
+    summed over S — index_add's per-sample sums (a sample with no rows gets zeros).
+    Slots that collide lose rows there (so the compiled sums are the slots'), and eager
+    ignores the slots (index_add)."""
+    gen = torch.Generator().manual_seed(0)
+    counts = [3, 0, 1, 5, 2]
+    sample = torch.repeat_interleave(torch.arange(5), torch.tensor(counts))
+    ranks = torch.cat([torch.arange(c) for c in counts])
+    x = torch.randn(len(sample), 3, 3, generator=gen, dtype=torch.float64)
+    expected = torch.zeros(5, 3, 3, dtype=torch.float64).index_add(0, sample, x)
+    assert expected[1].abs().max() == 0
+
+    def sums(x, sample, slot):
+        return core.BlockRows(5, sample, slot, max(counts)).to_samples(x)
+
+    compiled = torch.compile(sums, fullgraph=True)
+    torch.testing.assert_close(compiled(x, sample, ranks), expected, rtol=1e-14, atol=1e-14)
+    colliding = torch.zeros_like(ranks)
+    assert not torch.allclose(compiled(x, sample, colliding), expected)
+    torch.testing.assert_close(sums(x, sample, colliding), expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("case", ["eager", "compiled", "compiled, padded"])
+def test_the_compiled_schedule_gives_each_row_its_rank_within_its_sample(case):
+    """With ``compile_step`` and no padding rows, each step's slots are its rows' ranks
+    among their sample's rows (counted here one row at a time), below the step's K';
+    eager, or with padding rows (which are sample 0's), there are none."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3 if case.endswith("padded") else 60, steps=6)
+    z, masks = {"camera": data["meas_camera"]}, {"camera": data["mask_camera"]}
+    with core.temporarily(ekf, compile_step=case != "eager"):
+        plan = ekf.update_schedule(z, masks, ("camera",))["camera"]
+    assert all(b is not None for b in plan.blocks)
+    if case != "compiled":
+        assert plan.slots == [None] * 6
+        assert (plan.real is not None) == (case == "compiled, padded")
+        return
+    assert plan.real is None
+    for blocks, slots, kept in zip(plan.blocks, plan.slots, plan.kept):
+        seen: dict[int, int] = {}
+        expected = []
+        for b in blocks[:, 0].tolist():
+            expected.append(seen.get(b, 0))
+            seen[b] = expected[-1] + 1
+        assert slots.tolist() == expected and max(expected) < kept
+        assert max(seen.values()) > 1  # some sample has several rows
+
+
+def test_bad_slots_are_named():
+    ekf, mean, cov, z, mask = one_step()
+    blocks = torch.nonzero(measured_blocks(z, mask))
+    args = (mean, cov, ekf.sensors["camera"], ekf.measurement_noise["camera"].cholesky(), z)
+    ranks = torch.zeros(len(blocks), dtype=torch.long)
+    with pytest.raises(ValueError, match=rf"slots must have shape \({len(blocks)}\) .*got \(3,\)"):
+        update(*args, blocks=blocks, slots=ranks[:3], num_kept=6)
+    with pytest.raises(TypeError, match="slots must be an int64 or int32 tensor, got torch.float"):
+        update(*args, blocks=blocks, slots=ranks.double(), num_kept=6)
+    with pytest.raises(ValueError, match="slots needs num_kept"):
+        update(*args, blocks=blocks, slots=ranks)

@@ -317,6 +317,7 @@ def update(
     live: Tensor | None = None,
     block_measurements: Tensor | None = None,
     by_row: bool = False,
+    slots: Tensor | None = None,
     checked: bool = True,
 ) -> UpdateResult:
     """Joint EKF update with K independent measurement blocks (information or covariance form).
@@ -380,6 +381,11 @@ def update(
             ``gated`` by row, ``(N, 1, …)`` in the order of ``blocks``, instead of
             unpacked into ``(B, K, …)`` (the filter scatters a whole run's rows once,
             after its time loop).
+        slots: with ``blocks``, each row's rank among its sample's rows (0, 1, … in row
+            order), long ``(N,)``, each < ``num_kept`` (which must then be given): under
+            ``torch.compile`` the per-sample sums scatter each row into its own slot and
+            sum the slots instead of adding into its sample (:class:`BlockRows`), which
+            compiled parallel code runs without atomic adds. None, or eager: scatter-add.
         checked: True: a Cholesky factorisation that fails even with jitter raises
             :class:`~torchekf.errors.FilterDivergenceError`; False (the lean step): it
             gives NaN in its samples' outputs, with no host read (the caller checks).
@@ -412,7 +418,13 @@ def update(
         if blocks.shape[0] == 0:
             return _no_update(mean, cov, measurement, return_innovation_cov, by_row)
         sample, block = blocks.unbind(-1)
-        rows = BlockRows(batch, sample)
+        if slots is not None:
+            _check_shape("slots", slots, (blocks.shape[0],), "N, one rank per row of blocks")
+            if slots.dtype not in (torch.int64, torch.int32):
+                raise TypeError(f"slots must be an int64 or int32 tensor, got {slots.dtype}")
+            if num_kept is None:
+                raise ValueError("slots needs num_kept: the number of slots per sample")
+        rows = BlockRows(batch, sample, slots, 0 if num_kept is None else int(num_kept))
         index = block[:, None]
         present = torch.ones_like(index, dtype=torch.bool) if live is None else live[:, None]
         if block_measurements is None:
@@ -518,26 +530,34 @@ def packed_blocks(
             f"got {len(pack)}"
         )
     steps = _packed_steps(torch.nonzero(present.transpose(0, 1)), None, pack, fixed)
-    return [(blocks, live) for blocks, live, _ in steps]
+    return [(blocks, live) for blocks, live, _, _ in steps]
 
 
 def _packed_steps(
-    triples: Tensor, entries: Tensor | None, pack: list[bool], fixed: bool
-) -> list[tuple[Tensor | None, Tensor | None, Tensor | None]]:
+    triples: Tensor,
+    entries: Tensor | None,
+    pack: list[bool],
+    fixed: bool,
+    ranks: Tensor | None = None,
+) -> list[tuple[Tensor | None, ...]]:
     """:func:`packed_blocks` from the run's measured (t, b, k) triples ``(P, 3)``,
-    sorted by t (:func:`measured_rows`), with their measurements ``(P, m)`` split by
-    step too (None: not split); one entry of ``pack`` per step. Returns per step
-    ``(blocks, live, z rows)``, all None where the step is not packed."""
+    sorted by t (:func:`measured_rows`), with their measurements ``(P, m)`` and their
+    ranks within their (t, b) ``(P,)`` (:func:`update`'s ``slots``) split by step too
+    (None: not split; ranks only where no step is padded); one entry of ``pack`` per
+    step. Returns per step ``(blocks, live, z rows, slots)``, all None where the step is
+    not packed."""
     steps = len(pack)
     if not any(pack):
-        return [(None, None, None)] * steps
+        return [(None, None, None, None)] * steps
     counts = torch.bincount(triples[:, 0], minlength=steps).tolist()
     if not fixed:
-        per_step = _split(triples[:, 1:], counts)
-        per_step_z = _split(entries, counts) if entries is not None else [None] * steps
+        per_step = [
+            [None] * steps if x is None else _split(x, counts)
+            for x in (triples[:, 1:], entries, ranks)
+        ]
         return [
-            (pairs, None, z) if on else (None, None, None)
-            for pairs, z, on in zip(per_step, per_step_z, pack)
+            (pairs, None, z, slot) if on else (None, None, None, None)
+            for pairs, z, slot, on in zip(*per_step, pack)
         ]
     # Padding rows are live false. A run whose steps have at most FIXED_ROWS[-1] rows pads
     # every packed step to one fixed N; a larger run pads to at least 2 rows (torch.compile
@@ -557,6 +577,8 @@ def _packed_steps(
         pairs, z = torch.stack((triples[:, 1], triples[:, 2]), 1), entries
         live = torch.ones(len(triples), dtype=torch.bool, device=triples.device)
     else:
+        # Padding rows are sample 0's: ranks would repeat its slots.
+        ranks = None
         device = triples.device
         starts = torch.tensor([0, *sizes], device=device).cumsum(0)
         firsts = torch.tensor([0, *counts], device=device).cumsum(0)
@@ -572,22 +594,22 @@ def _packed_steps(
         total = sum(sizes)
         pairs = triples.new_zeros(total, 2).index_put_((dest,), src)
         live = torch.zeros(total, dtype=torch.bool, device=device).index_fill_(0, dest, True)
+        z = None
         if entries is not None:
             z = entries.new_zeros(total, entries.shape[1]).index_put_((dest,), src_z)
-    buffers = [_split(pairs, sizes), _split(live, sizes)]
-    if entries is not None:
-        buffers.append(_split(z, sizes))
-    out: list[tuple[Tensor | None, Tensor | None, Tensor | None]] = []
+    buffers = [_split(x, sizes) if x is not None else None for x in (pairs, live, z, ranks)]
+    out: list[tuple[Tensor | None, ...]] = []
     for step, packed in enumerate(pack):
         if not packed:
-            out.append((None, None, None))
+            out.append((None, None, None, None))
             continue
-        views = [parts[step] for parts in buffers]
+        views = [None if parts is None else parts[step] for parts in buffers]
         if fixed_rows is None:
             # One compiled step for every N ≥ 2, not one per N.
             for x in views:
-                torch._dynamo.mark_dynamic(x, 0)
-        out.append((views[0], views[1], views[2] if entries is not None else None))
+                if x is not None:
+                    torch._dynamo.mark_dynamic(x, 0)
+        out.append(tuple(views))
     return out
 
 
@@ -610,6 +632,9 @@ class SensorSchedule:
         live: per step the pairs' live flags ``(N_t,)``; None: all live.
         rows: per step the pairs' measurements ``(N_t, m)``; None where not packed, or
             where z needs a gradient (the step then reads its rows from z).
+        slots: per step the pairs' ranks within their samples ``(N_t,)``
+            (:func:`update`'s ``slots``); None where not packed, with padding rows, or
+            without ``compile_step``.
         triples: where every update of the sensor runs packed (or is skipped), the
             (t, b, k) of the run's measured blocks, in the order of the steps' rows
             ``(P, 3)``: the steps return their per-block outputs by row and the filter
@@ -623,6 +648,7 @@ class SensorSchedule:
     blocks: list[Tensor | None]
     live: list[Tensor | None]
     rows: list[Tensor | None]
+    slots: list[Tensor | None]
     triples: Tensor | None = None
     real: Tensor | None = None
 
@@ -837,14 +863,30 @@ class BlockRows:
     of row i, so that the work is proportional to the blocks measured, not to B times
     the most any sample measures.
 
+    Per-sample sums of packed rows, Σ_{i: sample[i] = b} x_i, are a scatter-add into
+    ``(B, …)`` or, with ``slot`` under ``torch.compile``, a scatter into distinct slots
+    ``(B, S, …)`` summed over S: ``slot[i]`` is row i's rank among its sample's rows (0,
+    1, … in row order), so that no two rows share a slot.
+
     Args:
         num_samples: B.
         sample: the sample of each row, long ``(N,)``; None for padded.
+        slot: with ``sample``, each row's rank among its sample's rows, long ``(N,)``,
+            each < ``num_slots``; None: scatter-add.
+        num_slots: S, with ``slot``: at least the most rows of any sample.
     """
 
-    def __init__(self, num_samples: int, sample: Tensor | None = None) -> None:
+    def __init__(
+        self,
+        num_samples: int,
+        sample: Tensor | None = None,
+        slot: Tensor | None = None,
+        num_slots: int = 0,
+    ) -> None:
         self.num_samples = num_samples
         self.sample = sample
+        self.slot = slot
+        self.num_slots = num_slots
 
     def of_samples(self, x: Tensor) -> Tensor:
         """A per-sample tensor ``(B, …)`` at each row, ``(N, …)``."""
@@ -858,6 +900,14 @@ class BlockRows:
             # Every row is sample 0's. (Also: inductor fails to generate the atomic
             # scatter of index_add into a one-element output with a dynamic row count.)
             return x.sum(0, keepdim=True)
+        if self.slot is not None and torch.compiler.is_compiling():
+            # Each row into its own slot, then a plain sum over the S slots: no two rows
+            # share a destination, so compiled parallel code stores where index_add's
+            # scatter needs an atomic add per entry (B = 4096: 3.5× slower on two threads
+            # than one thread's plain adds; this 2.6× faster than the atomic scatter).
+            # Eager, index_add is one call that adds the rows in order.
+            slots = x.new_zeros((self.num_samples, self.num_slots) + x.shape[1:])
+            return slots.index_put((self.sample, self.slot), x).sum(1)
         return x.new_zeros((self.num_samples,) + x.shape[1:]).index_add(0, self.sample, x)
 
 
@@ -1241,6 +1291,7 @@ class ExtendedKalmanFilter(nn.Module):
         blocks: tuple[Tensor | None, ...],
         lives: tuple[Tensor | None, ...],
         rows: tuple[Tensor | None, ...],
+        slots: tuple[Tensor | None, ...],
         by_row: tuple[bool, ...],
         return_innovations: bool,
         update_form: str,
@@ -1252,8 +1303,9 @@ class ExtendedKalmanFilter(nn.Module):
         Args: x ``(B, n)``, P ``(B, d, d)``, u_t ``(B, du)``, per sensor of ``order``
         z_t ``(B, K, m)``, its mask ``(B, K)`` or None, L_R ``(m, m)``, K'_t, the
         packed update's (sample, block) pairs ``(N_t, 2)`` with their live flags
-        ``(N_t,)`` and measurements ``(N_t, m)`` (None: padded, see :func:`update`) and
-        whether its per-block outputs are returned by row; Q ``(d, d)``.
+        ``(N_t,)``, measurements ``(N_t, m)`` and slots ``(N_t,)`` (None: padded, see
+        :func:`update`) and whether its per-block outputs are returned by row; Q
+        ``(d, d)``.
 
         Returns:
             ``(x⁺, P⁺, log p(y_t), NIS, count, *per_block, *by_rows)``: per sensor, in
@@ -1267,8 +1319,8 @@ class ExtendedKalmanFilter(nn.Module):
         count = torch.zeros_like(ll)
         gates = self.active_gates()
         per_block, by_rows = [], []
-        for name, z, mask, chol, num_kept, pairs, live, z_rows, rowwise in zip(
-            order, measurements, masks, chols, kept, blocks, lives, rows, by_row
+        for name, z, mask, chol, num_kept, pairs, live, z_rows, slot, rowwise in zip(
+            order, measurements, masks, chols, kept, blocks, lives, rows, slots, by_row
         ):
             if rowwise and pairs is None:
                 # A skipped step (nothing measured) of a sensor returned by row: no rows.
@@ -1292,6 +1344,7 @@ class ExtendedKalmanFilter(nn.Module):
                         live=live,
                         block_measurements=z_rows,
                         by_row=rowwise,
+                        slots=slot,
                         checked=checked,
                     )
                 except FilterDivergenceError as err:
@@ -1527,8 +1580,18 @@ class ExtendedKalmanFilter(nn.Module):
             # A z that needs a gradient is read by the steps themselves (an input of the
             # checkpointed unroll's chunks), not gathered here.
             gathered = None if z.requires_grad else entries
-            blocks, live, rows = zip(*_packed_steps(triples, gathered, pack, self.compile_step))
-            schedule = SensorSchedule(list(kept), list(blocks), list(live), list(rows))
+            ranks = None
+            if self.compile_step:
+                # Each triple's rank among its (t, b)'s: the triples are sorted by t, then
+                # b, so it is its index less that of its (t, b)'s first.
+                firsts = per_sample.cumsum(0) - per_sample
+                ranks = (
+                    torch.arange(len(triples), device=z.device)
+                    - firsts[triples[:, 0] * batch + triples[:, 1]]
+                )
+            steps_plan = _packed_steps(triples, gathered, pack, self.compile_step, ranks)
+            blocks, live, rows, slots = (list(x) for x in zip(*steps_plan))
+            schedule = SensorSchedule(kept, blocks, live, rows, slots)
             if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
                 schedule.triples = triples
                 flags = [f for f in live if f is not None]
@@ -1579,7 +1642,7 @@ class ExtendedKalmanFilter(nn.Module):
         # of which these took several. A run without gradients reads its controls and
         # measurements here too; a checkpointed chunk's steps read them from the chunk's
         # inputs (detached copies) and index those.
-        fields = ("kept", "blocks", "live", "rows")
+        fields = ("kept", "blocks", "live", "rows", "slots")
         schedule_at = list(zip(*(at_each_step([getattr(s, f) for s in plan]) for f in fields)))
         masks_at = at_each_step(
             [masks[name].unbind(1) if name in masks else [None] * steps for name in order]
@@ -1596,7 +1659,7 @@ class ExtendedKalmanFilter(nn.Module):
             q, u, *rest = inputs
             chol_rs, zs = tuple(rest[:num_sensors]), rest[num_sensors:]
             u_t, z_t = inputs_at[t] if inputs_at else (u[:, t], tuple(z[:, t] for z in zs))
-            kept_t, blocks_t, live_t, rows_t = schedule_at[t]
+            kept_t, blocks_t, live_t, rows_t, slots_t = schedule_at[t]
             # With gradients recorded the first step runs eager: its belief does not
             # require grad where the later ones do, a second compiled graph for one step.
             out = (step_fn if t > 0 or not recording else self._step)(
@@ -1612,6 +1675,7 @@ class ExtendedKalmanFilter(nn.Module):
                 blocks_t,
                 live_t,
                 rows_t,
+                slots_t,
                 by_row,
                 return_innovations,
                 update_form,
