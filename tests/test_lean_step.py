@@ -107,6 +107,7 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
         ("reject", "predicted", "few", "fixed"),
         ("huber", "leave_one_out", "few", "dynamic"),
         ("reject", "predicted", "many", "dynamic"),
+        ("huber", "leave_one_out", "many", "slots"),
     ],
 )
 def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
@@ -118,15 +119,23 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
     calls LAPACK / BLAS), and the steps' different numbers of measured blocks share one
     compiled graph: padded to one fixed N (this run's at most 32 rows per step) or, with
     FIXED_ROWS empty, with N dynamic. Both batch regimes' inductor options
-    (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many"."""
+    (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many". "slots":
+    N dynamic on two threads, where the per-sample sums go by slot (BlockRows)."""
     monkeypatch.setattr(filter_module, "FEW_SEQUENCES", 16 if regime == "few" else 0)
-    if rows == "dynamic":
+    if rows != "fixed":
         monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
     ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2 if rows == "slots" else 1)
+    with filter_module.temporarily(ekf, compile_step=True):
+        plan = ekf.update_schedule(
+            {"camera": data["meas_camera"]}, {"camera": data["mask_camera"]}, ("camera",)
+        )["camera"]
+    assert all(s is not None for s in plan.slots) == (rows == "slots")
     per_step = measured_blocks(data["meas_camera"], data["mask_camera"]).sum((0, 2))
     assert len(set(per_step.tolist())) >= 3  # the steps' N differ
-    assert rows == "dynamic" or int(per_step.max()) <= filter_module.FIXED_ROWS[-1]
+    assert rows != "fixed" or int(per_step.max()) <= filter_module.FIXED_ROWS[-1]
     outputs, grads = [], []
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     for compiled in (False, True):
@@ -139,6 +148,7 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
             + [res.innovation_covs["camera"], res.masks["camera"], res.gated["camera"]]
         )
         grads.append([p.grad.clone() for p in ekf.parameters()])
+    torch.set_num_threads(threads)
     assert ekf._compiled is not None and not ekf._compile_failed  # it did compile
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 1
     for eager, compiled in zip(outputs[0] + grads[0], outputs[1] + grads[1]):

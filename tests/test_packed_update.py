@@ -376,11 +376,21 @@ def test_compiled_slot_sums_are_the_scatter_add_and_what_compiled_code_runs():
     torch.testing.assert_close(sums(x, sample, colliding), expected, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("case", ["eager", "compiled", "compiled, padded"])
-def test_the_compiled_schedule_gives_each_row_its_rank_within_its_sample(case):
-    """With ``compile_step`` and no padding rows, each step's slots are its rows' ranks
-    among their sample's rows (counted here one row at a time), below the step's K';
-    eager, or with padding rows (which are sample 0's), there are none."""
+@pytest.fixture
+def threads():
+    """Set torch's thread count for a test (restored after)."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("case", ["eager", "compiled", "compiled, padded", "compiled, one thread"])
+def test_the_compiled_schedule_gives_each_row_its_rank_within_its_sample(case, threads):
+    """With ``compile_step`` on two threads and no padding rows, each step's slots are
+    its rows' ranks among their sample's rows (counted here one row at a time), below
+    the step's K'; eager, with padding rows (which are sample 0's) or on one thread
+    (plain adds, no atomics), there are none."""
+    threads(1 if case.endswith("one thread") else 2)
     ekf = camera_filter()
     data = camera_data(ekf, batch=3 if case.endswith("padded") else 60, steps=6)
     z, masks = {"camera": data["meas_camera"]}, {"camera": data["mask_camera"]}

@@ -634,7 +634,7 @@ class SensorSchedule:
             where z needs a gradient (the step then reads its rows from z).
         slots: per step the pairs' ranks within their samples ``(N_t,)``
             (:func:`update`'s ``slots``); None where not packed, with padding rows, or
-            without ``compile_step``.
+            without ``compile_step`` on more than one thread.
         triples: where every update of the sensor runs packed (or is skipped), the
             (t, b, k) of the run's measured blocks, in the order of the steps' rows
             ``(P, 3)``: the steps return their per-block outputs by row and the filter
@@ -1581,9 +1581,12 @@ class ExtendedKalmanFilter(nn.Module):
             # checkpointed unroll's chunks), not gathered here.
             gathered = None if z.requires_grad else entries
             ranks = None
-            if self.compile_step:
-                # Each triple's rank among its (t, b)'s: the triples are sorted by t, then
-                # b, so it is its index less that of its (t, b)'s first.
+            if self.compile_step and torch.get_num_threads() > 1:
+                # Slots pay where the compiled code runs on several threads (its
+                # scatter-add is then atomic adds); on one it adds plainly, cheaper than
+                # the slots' (B, S, …) buffer (B = 256 forward+backward: 143 against 163
+                # ms). Each triple's rank among its (t, b)'s: the triples are sorted by
+                # t, then b, so it is its index less that of its (t, b)'s first.
                 firsts = per_sample.cumsum(0) - per_sample
                 ranks = (
                     torch.arange(len(triples), device=z.device)
