@@ -1561,9 +1561,8 @@ class ExtendedKalmanFilter(nn.Module):
             z = measurements[name]
             batch, steps = z.shape[:2]
             triples, entries = measured_rows(z, masks.get(name))
-            per_sample = torch.bincount(
-                triples[:, 0] * batch + triples[:, 1], minlength=steps * batch
-            )
+            step_sample = triples[:, 0] * batch + triples[:, 1]
+            per_sample = torch.bincount(step_sample, minlength=steps * batch)
             kept = per_sample.view(steps, batch).amax(1).tolist()
             most = max(kept)
             if self.compile_step and most > 0:
@@ -1588,10 +1587,7 @@ class ExtendedKalmanFilter(nn.Module):
                 # ms). Each triple's rank among its (t, b)'s: the triples are sorted by
                 # t, then b, so it is its index less that of its (t, b)'s first.
                 firsts = per_sample.cumsum(0) - per_sample
-                ranks = (
-                    torch.arange(len(triples), device=z.device)
-                    - firsts[triples[:, 0] * batch + triples[:, 1]]
-                )
+                ranks = torch.arange(len(triples), device=z.device) - firsts[step_sample]
             steps_plan = _packed_steps(triples, gathered, pack, self.compile_step, ranks)
             blocks, live, rows, slots = (list(x) for x in zip(*steps_plan))
             schedule = SensorSchedule(kept, blocks, live, rows, slots)
