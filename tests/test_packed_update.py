@@ -157,10 +157,13 @@ def test_by_row_and_gathered_measurements_need_blocks_and_rows_of_their_shape():
     ekf, mean, cov, z, mask = one_step()
     blocks, live = padded_rows(z, mask)
     args = (mean, cov, ekf.sensors["camera"], ekf.measurement_noise["camera"].cholesky(), z)
-    with pytest.raises(ValueError, match="by_row and block_measurements need blocks"):
+    need = "by_row, block_measurements and slots need blocks"
+    with pytest.raises(ValueError, match=need):
         update(*args, mask, by_row=True)
-    with pytest.raises(ValueError, match="by_row and block_measurements need blocks"):
+    with pytest.raises(ValueError, match=need):
         update(*args, mask, block_measurements=z[0])
+    with pytest.raises(ValueError, match=need):
+        update(*args, mask, slots=torch.zeros(len(blocks), dtype=torch.long), num_kept=6)
     with pytest.raises(
         ValueError, match=rf"block_measurements must have shape \({len(blocks)}, 3\).*got \(4, 3\)"
     ):

@@ -440,8 +440,8 @@ def update(
         pred, jac, valid = model.predict(mean.index_select(0, sample), index)
         use_covariance = False
     else:
-        if by_row or block_measurements is not None:
-            raise ValueError("by_row and block_measurements need blocks (the packed update)")
+        if by_row or block_measurements is not None or slots is not None:
+            raise ValueError("by_row, block_measurements and slots need blocks (the packed update)")
         rows = BlockRows(batch)
         present = measured_blocks(measurement, mask)
         kept = int(present.sum(-1).max()) if num_kept is None else int(num_kept)
