@@ -13,6 +13,14 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 
 
+@pytest.fixture
+def threads():
+    """Set torch's thread count for a test (restored after)."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)
+
+
 # The slowest files first, slowest to fastest (per-file sums of `pytest --durations=80`, 2
 # workers on 2 cores: ≈ 285 s down to 44 s), the rest after them in their usual order. With
 # `--dist loadfile` a file runs whole on one worker, and xdist's default order (most tests

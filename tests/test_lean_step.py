@@ -111,7 +111,7 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
     ],
 )
 def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
-    mode, statistic, regime, rows, monkeypatch
+    mode, statistic, regime, rows, monkeypatch, threads
 ):
     """``compile_step=True``: every output and the gradient of the log-likelihood with
     respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
@@ -126,8 +126,7 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
         monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
     ekf = gated_camera_filter(mode, statistic)
     data = camera_data(ekf, 4, 12, seed=3)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2 if rows == "slots" else 1)
+    threads(2 if rows == "slots" else 1)
     with filter_module.temporarily(ekf, compile_step=True):
         plan = ekf.update_schedule(
             {"camera": data["meas_camera"]}, {"camera": data["mask_camera"]}, ("camera",)
@@ -148,7 +147,6 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
             + [res.innovation_covs["camera"], res.masks["camera"], res.gated["camera"]]
         )
         grads.append([p.grad.clone() for p in ekf.parameters()])
-    torch.set_num_threads(threads)
     assert ekf._compiled is not None and not ekf._compile_failed  # it did compile
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs == 1
     for eager, compiled in zip(outputs[0] + grads[0], outputs[1] + grads[1]):

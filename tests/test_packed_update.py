@@ -379,14 +379,6 @@ def test_compiled_slot_sums_are_the_scatter_add_and_what_compiled_code_runs():
     torch.testing.assert_close(sums(x, sample, colliding), expected, rtol=0, atol=0)
 
 
-@pytest.fixture
-def threads():
-    """Set torch's thread count for a test (restored after)."""
-    before = torch.get_num_threads()
-    yield torch.set_num_threads
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("case", ["eager", "compiled", "compiled, padded", "compiled, one thread"])
 def test_the_compiled_schedule_gives_each_row_its_rank_within_its_sample(case, threads):
     """With ``compile_step`` on two threads and no padding rows, each step's slots are

@@ -408,22 +408,17 @@ def update(
     index = None
     if blocks is not None:
         # Packed: one row per listed block (K = 1), its sample's state gathered.
-        _check_shape("blocks", blocks, (None, 2), "N, 2 (sample, block)")
-        if blocks.dtype not in (torch.int64, torch.int32):
-            raise TypeError(f"blocks must be an int64 or int32 tensor, got {blocks.dtype}")
+        _check_typed("blocks", blocks, (None, 2), "N, 2 (sample, block)", _INDEX)
+        n = blocks.shape[0]
         if live is not None:
-            _check_shape("live", live, (blocks.shape[0],), "N, one flag per row of blocks")
-            if live.dtype != torch.bool:
-                raise TypeError(f"live must be a bool tensor, got {live.dtype}")
-        if blocks.shape[0] == 0:
-            return _no_update(mean, cov, measurement, return_innovation_cov, by_row)
-        sample, block = blocks.unbind(-1)
+            _check_typed("live", live, (n,), "N, one flag per row of blocks", _FLAG)
         if slots is not None:
-            _check_shape("slots", slots, (blocks.shape[0],), "N, one rank per row of blocks")
-            if slots.dtype not in (torch.int64, torch.int32):
-                raise TypeError(f"slots must be an int64 or int32 tensor, got {slots.dtype}")
+            _check_typed("slots", slots, (n,), "N, one rank per row of blocks", _INDEX)
             if num_kept is None:
                 raise ValueError("slots needs num_kept: the number of slots per sample")
+        if n == 0:
+            return _no_update(mean, cov, measurement, return_innovation_cov, by_row)
+        sample, block = blocks.unbind(-1)
         rows = BlockRows(batch, sample, slots, 0 if num_kept is None else int(num_kept))
         index = block[:, None]
         present = torch.ones_like(index, dtype=torch.bool) if live is None else live[:, None]
@@ -1106,6 +1101,21 @@ def _check_shape(name: str, t: Tensor, expected: tuple, what: str) -> None:
     if not ok:
         shown = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
         raise ValueError(f"{name} must have shape {shown} ({what}), got {tuple(t.shape)}")
+
+
+_INDEX = ((torch.int64, torch.int32), "an int64 or int32")
+_FLAG = ((torch.bool,), "a bool")
+
+
+def _check_typed(
+    name: str, t: Tensor, expected: tuple, what: str, dtypes: tuple[tuple, str]
+) -> None:
+    """:func:`_check_shape`, and a TypeError naming ``name`` unless its dtype is one of
+    ``dtypes`` (the allowed dtypes and how the message names them)."""
+    _check_shape(name, t, expected, what)
+    allowed, kind = dtypes
+    if t.dtype not in allowed:
+        raise TypeError(f"{name} must be {kind} tensor, got {t.dtype}")
 
 
 @contextmanager
