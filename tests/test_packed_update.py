@@ -324,6 +324,48 @@ def test_schedule_returns_a_many_block_sensor_by_row_and_the_filter_scatters_it(
         )
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("layout", ["mask", "mask with a masked NaN", "NaN, no mask"])
+def test_the_used_mask_is_the_measured_mask_less_the_unused_rows(monkeypatch, compiled, layout):
+    """``used_blocks`` starts from the schedule's mask of the measured blocks and clears
+    the blocks of the unused rows (``compile_step``'s padding rows left out), without
+    scattering every row: the scatter of the rows' flags, with every row used, one unused
+    or a third; blocks that the mask names but a NaN leaves out take the scatter."""
+    ekf = camera_filter()
+    data = camera_data(ekf, batch=3, steps=8)
+    data["mask_camera"][1:, 5] = False  # one measured block at step 5: padding when compiled
+    z, mask = data["meas_camera"].clone(), data["mask_camera"].clone()
+    if layout != "mask":
+        b, t, k = torch.nonzero(mask)[3]
+        z[b, t, k, 1] = float("nan")
+    masks = {"camera": mask}
+    if layout == "NaN, no mask":
+        z, masks = torch.where(mask[..., None], z, float("nan")), {}
+    with core.temporarily(ekf, compile_step=compiled):
+        plan = ekf.update_schedule({"camera": z}, masks, ("camera",))["camera"]
+    assert plan.triples is not None and (plan.real is not None) == compiled
+    expected = measured_blocks(z, masks.get("camera"))
+    assert (plan.measured is None) == (layout == "mask with a masked NaN")
+    if plan.measured is not None:
+        assert torch.equal(plan.measured, expected)
+    shape = mask.shape
+    num_rows = len(plan.triples) if plan.real is None else len(plan.real)
+    real = torch.ones(num_rows, dtype=torch.bool) if plan.real is None else plan.real
+    one = torch.zeros(num_rows, dtype=torch.bool)
+    one[torch.nonzero(real)[7, 0]] = True
+    third = torch.rand(num_rows, generator=torch.Generator().manual_seed(0)) < 1 / 3
+    for unused in (torch.zeros_like(one), one, third):
+        used = (real & ~unused)[:, None]  # padding rows are never used
+        scattered = core.scatter_rows(used, plan, shape)
+        assert scattered.sum() == used[real].sum() and (scattered <= expected).all()
+        with monkeypatch.context() as patch:
+            if plan.measured is not None:
+                patch.setattr(core, "scatter_rows", None)  # must not scatter every row
+            got = core.used_blocks(used, plan, shape)
+        assert torch.equal(got, scattered) and got.is_contiguous()
+        assert got.data_ptr() not in (mask.data_ptr(), z.data_ptr())
+
+
 @pytest.mark.parametrize(
     "form, packs", [("auto", True), ("information", True), ("covariance", False)]
 )

@@ -82,6 +82,7 @@ __all__ = [
     "measured_rows",
     "SensorSchedule",
     "scatter_rows",
+    "used_blocks",
     "GATE_MODES",
     "GATE_STATISTICS",
 ]
@@ -637,6 +638,9 @@ class SensorSchedule:
             step unpacks its own.
         real: with ``triples`` and padding rows, which of the steps' rows, concatenated
             over t, are real ``(Σ_t N_t,)``; None: all.
+        measured: with ``triples``, the blocks they are as a mask ``(B, T, K)``, where
+            known without a scatter (the sensor's mask, or its finite blocks without one);
+            None: not known.
     """
 
     kept: list[int]
@@ -646,6 +650,7 @@ class SensorSchedule:
     slots: list[Tensor | None]
     triples: Tensor | None = None
     real: Tensor | None = None
+    measured: Tensor | None = None
 
 
 def measured_triples(measurement: Tensor, mask: Tensor | None) -> Tensor:
@@ -670,6 +675,16 @@ def measured_rows(measurement: Tensor, mask: Tensor | None) -> tuple[Tensor, Ten
     Returns: ``(triples, z)``: long ``(P, 3)``, (t, b, k) sorted by t, then b, then k,
     and their measurements ``(P, m)``.
     """
+    triples, entries, _ = _measured_rows(measurement, mask)
+    return triples, entries
+
+
+def _measured_rows(
+    measurement: Tensor, mask: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """:func:`measured_rows`, and the blocks the triples are as a mask ``(B, T, K)``
+    where that costs nothing more (``mask`` with every masked block finite, or the finite
+    blocks without a mask); None where some masked blocks were left out."""
     measured = torch.isfinite(measurement).all(-1) if mask is None else mask
     # nonzero of a (T, B, K) transposed view reads it in (T, B, K) order, strided: a
     # contiguous copy first is faster (half the time at B = 4096, T = 100, K = 60).
@@ -685,9 +700,11 @@ def measured_rows(measurement: Tensor, mask: Tensor | None) -> tuple[Tensor, Ten
     # one reduction instead of a test per entry (1 ms instead of 12 at B = 4096, T = 100,
     # 60 landmarks); a sum that overflows takes the exact test.
     if mask is None or bool(torch.isfinite(entries.detach().sum())):
-        return triples, entries
+        return triples, entries, measured
     finite = torch.isfinite(entries).all(-1)
-    return (triples, entries) if bool(finite.all()) else (triples[finite], entries[finite])
+    if bool(finite.all()):
+        return triples, entries, measured
+    return triples[finite], entries[finite], None
 
 
 def _flat_block_index(t: Tensor, b: Tensor, k: Tensor, steps: int, blocks: int) -> Tensor:
@@ -1570,7 +1587,7 @@ class ExtendedKalmanFilter(nn.Module):
         for name in order:
             z = measurements[name]
             batch, steps = z.shape[:2]
-            triples, entries = measured_rows(z, masks.get(name))
+            triples, entries, measured = _measured_rows(z, masks.get(name))
             step_sample = triples[:, 0] * batch + triples[:, 1]
             per_sample = torch.bincount(step_sample, minlength=steps * batch)
             kept = per_sample.view(steps, batch).amax(1).tolist()
@@ -1602,7 +1619,7 @@ class ExtendedKalmanFilter(nn.Module):
             blocks, live, rows, slots = (list(x) for x in zip(*steps_plan))
             schedule = SensorSchedule(kept, blocks, live, rows, slots)
             if any(pack) and all(on or k == 0 for on, k in zip(pack, kept)):
-                schedule.triples = triples
+                schedule.triples, schedule.measured = triples, measured
                 flags = [f for f in live if f is not None]
                 if flags and sum(f.shape[0] for f in flags) != len(triples):
                     # Padding rows (only compile_step pads): the real ones are marked live.
@@ -1714,12 +1731,36 @@ class ExtendedKalmanFilter(nn.Module):
                 kinds += [result.innovations, result.innovation_covs]
             for into in kinds:
                 value = next(rows if rowwise else per_block)
-                into[name] = (
-                    scatter_rows(value, schedules[name], measurements[name].shape[:3])
-                    if rowwise
-                    else value
-                )
+                if not rowwise:
+                    into[name] = value
+                elif into is result.masks:
+                    into[name] = used_blocks(value, schedules[name], measurements[name].shape[:3])
+                else:
+                    into[name] = scatter_rows(value, schedules[name], measurements[name].shape[:3])
         return result
+
+
+def used_blocks(used: Tensor, schedule: SensorSchedule, shape: torch.Size) -> Tensor:
+    """The run's used-block mask from the steps' per-row flags: :func:`scatter_rows`,
+    or, where the schedule knows its blocks' mask, that mask with its unused rows'
+    blocks cleared (a copy of B·T·K flags and a scatter of the few unused rows instead of
+    a scatter of every row: ≈ 3 against 13 ms at B = 4096, T = 100, 60 landmarks).
+
+    Args:
+        used: the steps' rows' flags, concatenated over t, bool ``(Σ_t N_t, 1)``.
+        schedule: the sensor's schedule (its ``triples``, ``real`` and ``measured``).
+        shape: ``(B, T, K)``.
+
+    Returns:
+        bool ``(B, T, K)``, contiguous.
+    """
+    if schedule.measured is None:
+        return scatter_rows(used, schedule, shape)
+    real = used[:, 0] if schedule.real is None else used[schedule.real, 0]
+    out = schedule.measured.clone(memory_format=torch.contiguous_format)
+    t, b, k = schedule.triples[~real].unbind(-1)
+    out.view(-1)[_flat_block_index(t, b, k, shape[1], shape[2])] = False
+    return out
 
 
 def scatter_rows(rows: Tensor, schedule: SensorSchedule, shape: torch.Size) -> Tensor:
