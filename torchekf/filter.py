@@ -1756,9 +1756,8 @@ def used_blocks(used: Tensor, schedule: SensorSchedule, shape: torch.Size) -> Te
     """
     if schedule.measured is None:
         return scatter_rows(used, schedule, shape)
-    real = used[:, 0] if schedule.real is None else used[schedule.real, 0]
     out = schedule.measured.clone(memory_format=torch.contiguous_format)
-    t, b, k = schedule.triples[~real].unbind(-1)
+    t, b, k = schedule.triples[~_real_rows(used, schedule)].unbind(-1)
     out.view(-1)[_flat_block_index(t, b, k, shape[1], shape[2])] = False
     return out
 
@@ -1775,10 +1774,16 @@ def scatter_rows(rows: Tensor, schedule: SensorSchedule, shape: torch.Size) -> T
     Returns:
         ``(B, T, K, *E)``: out[b, t, k] = the row of block (t, b, k); 0 where unmeasured.
     """
-    rows = rows[:, 0] if schedule.real is None else rows[schedule.real, 0]
+    rows = _real_rows(rows, schedule)
     batch, steps, blocks = shape
     t, b, k = schedule.triples.unbind(-1)
     # One flat index into (B·T·K, *E): half the time of indexing with three tensors.
     flat = rows.new_zeros((batch * steps * blocks,) + rows.shape[1:])
     flat = flat.index_put((_flat_block_index(t, b, k, steps, blocks),), rows)
     return flat.view(tuple(shape) + rows.shape[1:])
+
+
+def _real_rows(rows: Tensor, schedule: SensorSchedule) -> Tensor:
+    """The steps' rows ``(Σ_t N_t, 1, *E)`` less the padding rows: ``(P, *E)``, in the
+    order of the schedule's ``triples``."""
+    return rows[:, 0] if schedule.real is None else rows[schedule.real, 0]
