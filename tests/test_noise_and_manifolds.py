@@ -96,6 +96,24 @@ def test_vector_space_retract_local_round_trip(x, y):
     torch.testing.assert_close(space.retract(x, delta), y, rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("angles", [(), (2,), (0, 3), (0, 1, 2, 3)])
+def test_vector_space_wraps_its_angles_only(angles):
+    space = VectorSpace(4, angle_indices=angles)
+    v = torch.linspace(-20.0, 20.0, 2 * 5 * 4, dtype=torch.float64).reshape(2, 5, 4)
+    v.requires_grad_(True)
+    expected = torch.stack(
+        [wrap_angle(v[..., i]) if i in angles else v[..., i] for i in range(4)], -1
+    )
+    out = space.retract(v, torch.zeros_like(v))
+    assert torch.equal(out, expected)
+    assert torch.equal(space.local(torch.zeros_like(v), v), expected)
+    # The wrap's derivative is 1 on every component (angles included).
+    (grad,) = torch.autograd.grad(out.sum(), v)
+    assert torch.equal(grad, torch.ones_like(v))
+    compiled = torch.compile(space.retract, fullgraph=True, dynamic=False)
+    assert torch.equal(compiled(v.detach(), torch.zeros_like(v)), expected.detach())
+
+
 def test_vector_space_errors():
     with pytest.raises(ValueError, match="angle_indices entry 3 is outside"):
         VectorSpace(3, (3,))

@@ -97,9 +97,16 @@ class VectorSpace(Manifold):
     def _wrap(self, v: Tensor) -> Tensor:
         if not self.angle_indices:
             return v
-        is_angle = torch.zeros(self.dim, dtype=torch.bool, device=v.device)
-        is_angle[list(self.angle_indices)] = True
-        return torch.where(is_angle, wrap_angle(v), v)
+        if len(self.angle_indices) == self.dim:
+            return wrap_angle(v)
+        # Each angle wrapped alone and put in place by a comparison of component indices:
+        # compiled code then computes the remainder of the angles only, where wrapping all
+        # of v and keeping the angles by a mask computes (and pays for) every component's.
+        index = torch.arange(self.dim, device=v.device)
+        out = v
+        for i in self.angle_indices:
+            out = torch.where(index == i, wrap_angle(v[..., i : i + 1]), out)
+        return out
 
     def retract(self, x: Tensor, delta: Tensor) -> Tensor:
         return self._wrap(x + delta)
