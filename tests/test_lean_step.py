@@ -102,26 +102,24 @@ def test_step_is_one_graph_for_torch_compile(variant, form):
 
 
 @pytest.mark.parametrize(
-    "mode, statistic, regime, rows",
+    "mode, statistic, rows",
     [
-        ("reject", "predicted", "few", "fixed"),
-        ("huber", "leave_one_out", "few", "dynamic"),
-        ("reject", "predicted", "many", "dynamic"),
-        ("huber", "leave_one_out", "many", "slots"),
+        ("reject", "predicted", "fixed"),
+        ("huber", "leave_one_out", "dynamic"),
+        ("reject", "predicted", "slots"),
+        ("huber", "leave_one_out", "slots"),
     ],
 )
 def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
-    mode, statistic, regime, rows, monkeypatch, threads
+    mode, statistic, rows, monkeypatch, threads
 ):
     """``compile_step=True``: every output and the gradient of the log-likelihood with
     respect to every parameter (Q, R, intrinsics) equal the eager run's to 1e-12 of
     their scale (the compiled step writes its small-matrix algebra out, the eager one
     calls LAPACK / BLAS), and the steps' different numbers of measured blocks share one
     compiled graph: padded to one fixed N (this run's at most 32 rows per step) or, with
-    FIXED_ROWS empty, with N dynamic. Both batch regimes' inductor options
-    (``COMPILE_OPTIONS``): B = 4 is "few"; FEW_SEQUENCES = 0 makes it "many". "slots":
-    N dynamic on two threads, where the per-sample sums go by slot (BlockRows)."""
-    monkeypatch.setattr(filter_module, "FEW_SEQUENCES", 16 if regime == "few" else 0)
+    FIXED_ROWS empty, with N dynamic. "slots": N dynamic on two threads, where the
+    per-sample sums go by slot (BlockRows)."""
     if rows != "fixed":
         monkeypatch.setattr(filter_module, "FIXED_ROWS", ())
     ekf = gated_camera_filter(mode, statistic)

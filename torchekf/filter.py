@@ -90,19 +90,16 @@ __all__ = [
 GATE_MODES = ("reject", "huber")
 GATE_STATISTICS = ("predicted", "leave_one_out")
 
-# The compiled step's inductor options, by batch regime (each batch size is its own
-# compilation anyway: static shapes, see compile_settings). Up to a few hundred
-# sequences a step costs mostly the generated Python wrapper's per-call work, one
-# allocation per intermediate buffer and a size check per input: pointwise concatenation
-# fuses the stacks that the entry-by-entry small-matrix code builds into the kernels
-# (B = 1 on the default camera scenario: 39 buffers instead of ≈ 150, 87 µs per step
-# instead of 149; the default training step, B = 256: 0.26 s instead of 0.29 s). With
-# more sequences the same fusion recomputes those entries in every consumer of a stack
-# (B = 4096: forward 2 % and forward+backward 11 % slower; B = 1024: forward 10 %
-# faster, forward+backward the same), so it is left to inductor's heuristics from
-# B = 257 on: one regime for the large batches, whose cost then grows linearly in B. The
-# size checks repeat what torch.compile's guards already checked. Both regimes compile
-# scalar C++ (``cpp.simdlen`` 1: no SIMD): the step's loops gather packed rows by index
+# The compiled step's inductor options. A step costs much of its time in the generated
+# Python wrapper's per-call work, one allocation per intermediate buffer and a size check
+# per input: pointwise concatenation fuses the stacks that the entry-by-entry
+# small-matrix code builds into the kernel's loops instead of writing each into a buffer
+# of its own (B = 1 on the default camera scenario: 39 buffers instead of ≈ 150, 87 µs
+# per step instead of 149; the default training step, B = 256: 0.26 s instead of 0.29
+# s; B = 4096 forward 457 against 481 ms per run of 100 steps, forward+backward 809
+# against 903 ms, B = 1024 and 16 384 the same or faster, min of 4–20 alternating in one
+# process), and the size checks repeat what torch.compile's guards already checked.
+# Scalar C++ (``cpp.simdlen`` 1: no SIMD): the step's loops gather packed rows by index
 # and run d, m ≤ 8 small-matrix algebra entry by entry, which inductor's vectorised code
 # does no faster (2-core AVX2 machine: forward B = 1, 64, 1024, 4096 the same or up to
 # 6 % faster without, forward+backward B = 4096 1.5× faster, float32 forward B = 4096
@@ -111,11 +108,11 @@ GATE_STATISTICS = ("predicted", "leave_one_out")
 # it first builds and loads a probe library for every SIMD instruction set the CPU
 # reports (≈ 11 s on this 2-core machine, a tenth of a cold default fit) to pick an
 # instruction set that scalar code does not use. The generated code is the same.
-FEW_SEQUENCES = 256
-_SCALAR = {"cpp.simdlen": 1, "cpp.vec_isa_ok": False}
-COMPILE_OPTIONS: dict[str, dict[str, object]] = {
-    "few": {"force_pointwise_cat": True, "size_asserts": False, **_SCALAR},
-    "many": {"size_asserts": False, **_SCALAR},
+COMPILE_OPTIONS: dict[str, object] = {
+    "force_pointwise_cat": True,
+    "size_asserts": False,
+    "cpp.simdlen": 1,
+    "cpp.vec_isa_ok": False,
 }
 
 # A compiled run whose steps measure at most FIXED_ROWS[-1] blocks (over all its
@@ -1428,10 +1425,7 @@ class ExtendedKalmanFilter(nn.Module):
             )
             # Static shapes from compile_settings (entered once per run of steps), not
             # dynamic=False, which patches dynamo's config around every call.
-            self._compiled = {
-                regime: torch.compile(self._step, options=options)
-                for regime, options in COMPILE_OPTIONS.items()
-            }
+            self._compiled = torch.compile(self._step, options=COMPILE_OPTIONS)
 
         over_limit = False
 
@@ -1439,10 +1433,8 @@ class ExtendedKalmanFilter(nn.Module):
             nonlocal over_limit
             if self._compile_failed or over_limit:
                 return self._step(*args)
-            mean = args[0]
-            regime = "few" if mean.shape[0] <= FEW_SEQUENCES else "many"
             try:
-                return self._compiled[regime](*args)
+                return self._compiled(*args)
             except torch._dynamo.exc.FailOnRecompileLimitHit:
                 warnings.warn(
                     f"compile_step: the filter's step has been compiled {COMPILE_LIMIT} "
