@@ -99,14 +99,19 @@ class VectorSpace(Manifold):
             return v
         if len(self.angle_indices) == self.dim:
             return wrap_angle(v)
-        # Each angle wrapped alone and put in place by a comparison of component indices:
-        # compiled code then computes the remainder of the angles only, where wrapping all
-        # of v and keeping the angles by a mask computes (and pays for) every component's.
-        index = torch.arange(self.dim, device=v.device)
-        out = v
-        for i in self.angle_indices:
-            out = torch.where(index == i, wrap_angle(v[..., i : i + 1]), out)
-        return out
+        if len(self.angle_indices) == 1:
+            # One angle (a heading): wrapped alone and put in place by a comparison of
+            # component indices, so that compiled code computes its remainder only, where
+            # a mask (below) is data read at run time and every component's is computed
+            # (eager: 12.6 against 13.4 µs at B = 1, 45 against 67 µs at B = 4096, n = 3).
+            (i,) = self.angle_indices
+            index = torch.arange(self.dim, device=v.device)
+            return torch.where(index == i, wrap_angle(v[..., i : i + 1]), v)
+        # Several: one mask, a few operations whatever their number (a slice per angle
+        # costs ≈ 11 µs each in eager mode).
+        is_angle = torch.zeros(self.dim, dtype=torch.bool, device=v.device)
+        is_angle[list(self.angle_indices)] = True
+        return torch.where(is_angle, wrap_angle(v), v)
 
     def retract(self, x: Tensor, delta: Tensor) -> Tensor:
         return self._wrap(x + delta)
