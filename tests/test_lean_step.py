@@ -377,28 +377,56 @@ def test_a_compiled_config_holds_no_zero_dim_buffer(config):
     assert [name for name, t in buffers if t.dim() == 0] == []
 
 
-def test_the_scalar_step_compiles_without_probing_simd_and_leaves_inductors_probe_alone(
-    monkeypatch,
-):
-    """The step compiles scalar C++ (``cpp.simdlen`` 1), so inductor's SIMD probe — a
-    library built and loaded per instruction set, ≈ 11 s with a cold compile cache — is
-    not run for it (``cpp.vec_isa_ok`` False), and inductor's per-process list of SIMD
-    sets is not left empty by it: a later compilation elsewhere probes as usual."""
-    from torch._inductor import cpu_vec_isa
-
-    builds = []
-
-    def probe(isa, code: str) -> bool:
-        builds.append(str(isa))
-        return False
-
-    monkeypatch.setattr(cpu_vec_isa.VecISA, "check_build", probe)
-    cpu_vec_isa.valid_vec_isa_list.cache_clear()
+# Run in a fresh process: inductor keeps its SIMD answers per process. It prints what
+# inductor would pick for a SIMD compilation, and whether a compiled x + δ (its kernel
+# possibly loaded from the shared compile cache) equals the eager sum.
+SIMD_PROBE = """
+import json, sys
+import torch
+sys.path.insert(0, sys.argv[2])
+if sys.argv[1] == "train":
+    from helpers import camera_data, camera_filter, run_camera
     ekf = camera_filter()
     ekf.compile_step = True
-    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    with torch.no_grad():
-        run_camera(ekf, camera_data(ekf, 5, 4, seed=9))
-    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > graphs  # it compiled
-    assert builds == []
-    assert cpu_vec_isa.valid_vec_isa_list.cache_info().currsize == 0
+    run_camera(ekf, camera_data(ekf, 3, 4, seed=9)).log_likelihood.sum().backward()
+from torch._inductor import cpu_vec_isa
+x = torch.linspace(-20.0, 20.0, 40, dtype=torch.float64).reshape(2, 5, 4)
+delta = torch.linspace(0.0, 1.0, 40, dtype=torch.float64).reshape(2, 5, 4)
+summed = torch.compile(torch.add, fullgraph=True, dynamic=False)(x, delta)
+print(json.dumps({
+    "picked": str(cpu_vec_isa.pick_vec_isa()),
+    "usable": [str(isa) for isa in cpu_vec_isa.supported_vec_isa_list if isa],
+    "sum_equal": torch.equal(summed, x + delta),
+}))
+"""
+
+
+def test_a_compiled_training_step_leaves_the_users_compilations_their_simd():
+    """The step compiles scalar C++ (``cpp.simdlen`` 1) without answering inductor's
+    per-process SIMD probe for it: after a compiled forward and backward, inductor picks
+    the same instruction set for the user's own compilations as in a process that never
+    ran the filter, and a kernel that such a process compiled (shared compile cache)
+    computes the right values. With the probe answered "no SIMD" (``cpp.vec_isa_ok``
+    False), AVX-512 machines got AVX2 kernels, and AVX-512 kernels from the cache wrote
+    part of their output."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests_dir = str(Path(__file__).parent)
+
+    def probe(mode: str) -> dict:
+        out = subprocess.run(
+            [sys.executable, "-c", SIMD_PROBE, mode, tests_dir],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    untouched = probe("plain")
+    trained = probe("train")
+    assert trained["picked"] == untouched["picked"]
+    assert trained["usable"] == untouched["usable"]
+    assert untouched["sum_equal"] and trained["sum_equal"]

@@ -104,15 +104,16 @@ GATE_STATISTICS = ("predicted", "leave_one_out")
 # does no faster (2-core AVX2 machine: forward B = 1, 64, 1024, 4096 the same or up to
 # 6 % faster without, forward+backward B = 4096 1.5× faster, float32 forward B = 4096
 # 1.3×) and compiles in a third less time (the default training step: 26 s instead of
-# 37 s). ``cpp.vec_isa_ok`` False tells inductor so: otherwise, with a cold compile cache,
-# it first builds and loads a probe library for every SIMD instruction set the CPU
-# reports (≈ 11 s on this 2-core machine, a tenth of a cold default fit) to pick an
-# instruction set that scalar code does not use. The generated code is the same.
+# 37 s). Not ``cpp.vec_isa_ok`` False, which would spare inductor's SIMD probe (≈ 5 s
+# once per compile cache, 0.8 s per process): inductor caches the probe's answers per
+# process, and answered under it they stay "no SIMD" for every later compilation — the
+# user's own models lose SIMD (AVX-512 for good), and kernels loaded from the compile
+# cache that another process built with AVX-512 compute wrong values (seen: ``x + δ``
+# on 40 float64 numbers wrote 8 of them).
 COMPILE_OPTIONS: dict[str, object] = {
     "force_pointwise_cat": True,
     "size_asserts": False,
     "cpp.simdlen": 1,
-    "cpp.vec_isa_ok": False,
 }
 
 # A compiled run whose steps measure at most FIXED_ROWS[-1] blocks (over all its
@@ -164,8 +165,6 @@ def compile_settings() -> Iterator[None]:
 
     drop = _DropRecompileLimitLog()
     _DYNAMO_LOG.addFilter(drop)
-    isa_list = _vec_isa_cache()
-    isa_known = isa_list is not None and isa_list.cache_info().currsize > 0
     try:
         with (
             torch._dynamo.config.patch(
@@ -179,27 +178,6 @@ def compile_settings() -> Iterator[None]:
             yield
     finally:
         _DYNAMO_LOG.removeFilter(drop)
-        if isa_list is not None and not isa_known:
-            # inductor caches its SIMD list once per process; filled under the step's
-            # ``cpp.vec_isa_ok`` False, it would be empty, and the user's own compiled
-            # models would lose SIMD. Forget it: the next compilation outside the step
-            # probes as usual.
-            isa_list.cache_clear()
-
-
-def _vec_isa_cache():
-    """inductor's per-process cache of usable SIMD instruction sets
-    (``valid_vec_isa_list``, a ``functools.cache``), None where this torch has none."""
-    import importlib
-
-    for module in ("torch._inductor.cpu_vec_isa", "torch._inductor.codecache"):
-        try:
-            found = getattr(importlib.import_module(module), "valid_vec_isa_list", None)
-        except ImportError:
-            continue
-        if found is not None and hasattr(found, "cache_clear"):
-            return found
-    return None
 
 
 def symmetrize(mat: Tensor) -> Tensor:
