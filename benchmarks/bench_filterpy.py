@@ -53,6 +53,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import subprocess
 import sys
 import textwrap
@@ -351,28 +352,31 @@ def reset_peak_rss() -> bool:
 
 def alternating_best_times(
     runs: tuple[Callable[[], object], Callable[[], object]], min_rounds: int
-) -> tuple[tuple[float, float], float, int]:
-    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call, rounds)``:
-    a warm-up call of each, then rounds that call run 0 and run 1 in turn, so that both
-    bests come from the same minutes of a machine whose speed drifts (the warm-up of a
-    compiled filter includes its compilation): at least ``min_rounds``, then more while
-    the rounds have taken less than ``ROUNDS_SECONDS``, at most ``MAX_ROUNDS``."""
+) -> tuple[tuple[float, float], float, int, list[tuple[float, float]]]:
+    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call, rounds,
+    [(run 0's time, run 1's) per round])``: a warm-up call of each, then rounds that call
+    run 0 and run 1 in turn, so that both bests come from the same minutes of a machine
+    whose speed drifts (the warm-up of a compiled filter includes its compilation): at
+    least ``min_rounds``, then more while the rounds have taken less than
+    ``ROUNDS_SECONDS``, at most ``MAX_ROUNDS``."""
     warm_ups = []
     for run in runs:
         start = time.perf_counter()
         run()
         warm_ups.append(time.perf_counter() - start)
-    best = [math.inf, math.inf]
-    rounds, began = 0, time.perf_counter()
-    while rounds < min_rounds or (
-        rounds < MAX_ROUNDS and time.perf_counter() - began < ROUNDS_SECONDS
+    per_round: list[tuple[float, float]] = []
+    began = time.perf_counter()
+    while len(per_round) < min_rounds or (
+        len(per_round) < MAX_ROUNDS and time.perf_counter() - began < ROUNDS_SECONDS
     ):
-        for i, run in enumerate(runs):
+        times = []
+        for run in runs:
             start = time.perf_counter()
             run()
-            best[i] = min(best[i], time.perf_counter() - start)
-        rounds += 1
-    return (best[0], best[1]), warm_ups[0], rounds
+            times.append(time.perf_counter() - start)
+        per_round.append((times[0], times[1]))
+    best = tuple(min(times) for times in zip(*per_round))
+    return best, warm_ups[0], len(per_round), per_round
 
 
 def torchekf_run(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
@@ -395,7 +399,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
 
     reset = reset_peak_rss()
     before = rss_mib()
-    (seconds, fp_seconds), warm_up, rounds = alternating_best_times(
+    (seconds, fp_seconds), warm_up, rounds, per_round = alternating_best_times(
         (
             lambda: torchekf_run(ekf, data, mode),
             lambda: filterpy_batch(scenario, data, filterpy_count),
@@ -403,6 +407,8 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
         min_rounds,
     )
     peak = peak_rss_mib()
+    # Each round's ratio of rates: both filters in the same second of the machine.
+    round_ratios = [batch * fp / (filterpy_count * t) for t, fp in per_round]
     return {
         "mode": mode,
         "batch": batch,
@@ -416,6 +422,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
         "peak_reset": reset,
         "filterpy_sequences": filterpy_count,
         "filterpy_rate": filterpy_count * steps / fp_seconds,
+        "round_ratio_median": statistics.median(round_ratios),
     }
 
 
@@ -428,7 +435,7 @@ def measure_scaling(mode: str) -> dict:
     data, ekf = scenario_data(batch, STEPS)
     small = {k: v[:small_batch] if v.dim() else v for k, v in data.items()}
     ekf.compile_step = mode.endswith(COMPILED)
-    (large, little), _, rounds = alternating_best_times(
+    (large, little), _, rounds, _ = alternating_best_times(
         (lambda: torchekf_run(ekf, data, mode), lambda: torchekf_run(ekf, small, mode)),
         min_rounds=3,
     )
@@ -472,7 +479,8 @@ def run_worker(mode: str, batch: int, steps: int, filterpy_count: int) -> dict:
         f"(warm-up {row['warm_up_seconds']:6.1f} s) "
         f"{row['rate']:10.0f} traj-steps/s, peak RSS {row['peak_rss_mib']:6.0f} MiB  |  "
         f"filterpy ({filterpy_count:2d} seq) {row['filterpy_rate']:7.0f} traj-steps/s  |  "
-        f"ratio {row['rate'] / row['filterpy_rate']:7.2f}",
+        f"ratio {row['rate'] / row['filterpy_rate']:7.2f} "
+        f"(per round {row['round_ratio_median']:.2f})",
         flush=True,
     )
     return row
@@ -548,7 +556,9 @@ def report(
         "same minutes of a machine whose speed drifts): at least 3 (1 at B·T ≥ "
         f"{SINGLE_RUN_SIZE} or T ≥ {SINGLE_RUN_STEPS}), then more while the rounds have "
         f"taken less than {ROUNDS_SECONDS:g} s, at most {MAX_ROUNDS}; the times are the "
-        "best of the row's rounds. RSS before: the worker process with the data "
+        "best of the row's rounds, the ratio theirs; the ratio per round is that of one "
+        "round's two runs (the same seconds of the machine), its median over the rounds. "
+        "RSS before: the worker process with the data "
         "built, before the warm-up; peak RSS: its peak while both run (filterpy's "
         f"numpy arrays are small), data included, {memory}."
     )
@@ -569,15 +579,15 @@ def report(
         "",
         "| mode | B | T | rounds | torchekf time (s) | warm-up (s) | torchekf traj-steps/s "
         "| RSS before (MiB) | peak RSS (MiB) | filterpy sequences | filterpy traj-steps/s "
-        "| ratio |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| ratio | ratio per round, median |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         head = f"| {r['mode']} | {r['batch']} | {r['steps']} |"
         if "seconds" not in r:
             lines.append(
                 f"{head} skipped: estimated peak {r['estimated_peak_mib'] / 1024:.1f} GiB "
-                f"> {limit_gib:g} GiB | | | | | | | | |"
+                f"> {limit_gib:g} GiB | | | | | | | | | |"
             )
             continue
         lines.append(
@@ -586,7 +596,7 @@ def report(
             f"{r['rss_before_mib']:.0f} | "
             f"{r['peak_rss_mib']:.0f} | "
             f"{r['filterpy_sequences']} | {r['filterpy_rate']:.0f} | "
-            f"{r['rate'] / r['filterpy_rate']:.2f} |"
+            f"{r['rate'] / r['filterpy_rate']:.2f} | {r['round_ratio_median']:.2f} |"
         )
     lines += [
         "",
