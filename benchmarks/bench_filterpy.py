@@ -37,10 +37,13 @@ worker subprocess per row so that the peak RSS is the row's own. Each torchekf r
 forward (``torch.no_grad``) or forward+backward (log-likelihood summed, ``backward``),
 eager or with the filter's ``compile_step`` ("compiled" rows; the compilation is in the
 warm-up run, whose time is reported too); filterpy has no gradients, so its forward
-rate stands beside all of them. The scaling ratio time(B = 4096) / time(B = 1024) is
-given from those rows and, measured again with the two batch sizes alternating in one
-worker process (the smaller run on the first 1024 of the larger run's sequences), from
-the same minutes of the machine.
+rate stands beside all of them. A row's ratio is that of the two filters' best times
+over rounds that run one of each in turn; its ratio per round is the median over the
+rounds of each round's own ratio (both runs in the same seconds of the machine, whose
+speed drifts by more than 2 × between phases). The scaling ratio time(B = 4096) /
+time(B = 1024) is given from those rows and, measured again with the two batch sizes
+alternating in one worker process (the smaller run on the first 1024 of the larger run's
+sequences), from the same minutes of the machine.
 
     python benchmarks/bench_filterpy.py [--quick] [--write] [--max-peak-gib 16]
         [--filterpy-sequences 16] [--check-sequences 4]
