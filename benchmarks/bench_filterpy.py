@@ -355,8 +355,8 @@ def reset_peak_rss() -> bool:
 
 def alternating_best_times(
     runs: tuple[Callable[[], object], Callable[[], object]], min_rounds: int
-) -> tuple[tuple[float, float], float, int, list[tuple[float, float]]]:
-    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call, rounds,
+) -> tuple[tuple[float, float], float, list[tuple[float, float]]]:
+    """``((best wall time of run 0, of run 1), wall time of run 0's warm-up call,
     [(run 0's time, run 1's) per round])``: a warm-up call of each, then rounds that call
     run 0 and run 1 in turn, so that both bests come from the same minutes of a machine
     whose speed drifts (the warm-up of a compiled filter includes its compilation): at
@@ -379,7 +379,7 @@ def alternating_best_times(
             times.append(time.perf_counter() - start)
         per_round.append((times[0], times[1]))
     best = tuple(min(times) for times in zip(*per_round))
-    return best, warm_ups[0], len(per_round), per_round
+    return best, warm_ups[0], per_round
 
 
 def torchekf_run(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
@@ -402,7 +402,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
 
     reset = reset_peak_rss()
     before = rss_mib()
-    (seconds, fp_seconds), warm_up, rounds, per_round = alternating_best_times(
+    (seconds, fp_seconds), warm_up, per_round = alternating_best_times(
         (
             lambda: torchekf_run(ekf, data, mode),
             lambda: filterpy_batch(scenario, data, filterpy_count),
@@ -418,7 +418,7 @@ def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: 
         "steps": steps,
         "seconds": seconds,
         "warm_up_seconds": warm_up,
-        "rounds": rounds,
+        "rounds": len(per_round),
         "rate": batch * steps / seconds,
         "peak_rss_mib": peak,
         "rss_before_mib": before,
@@ -438,7 +438,7 @@ def measure_scaling(mode: str) -> dict:
     data, ekf = scenario_data(batch, STEPS)
     small = {k: v[:small_batch] if v.dim() else v for k, v in data.items()}
     ekf.compile_step = mode.endswith(COMPILED)
-    (large, little), _, rounds, _ = alternating_best_times(
+    (large, little), _, per_round = alternating_best_times(
         (lambda: torchekf_run(ekf, data, mode), lambda: torchekf_run(ekf, small, mode)),
         min_rounds=3,
     )
@@ -446,7 +446,7 @@ def measure_scaling(mode: str) -> dict:
         "mode": mode,
         "seconds": {str(batch): large, str(small_batch): little},
         "ratio": large / little,
-        "rounds": rounds,
+        "rounds": len(per_round),
     }
 
 
