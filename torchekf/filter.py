@@ -408,7 +408,7 @@ def update(
                 "N, m: one row per row of blocks",
             )
             measurement = block_measurements[:, None]
-        pred, jac, valid = model.predict(mean.index_select(0, sample), index)
+        pred, jac, valid = model.predict_rows(mean, sample, index)
         use_covariance = False
     else:
         if by_row or block_measurements is not None or slots is not None:

@@ -93,6 +93,15 @@ def _check_state(state: Tensor, dim: int, layout: str) -> None:
         raise ValueError(f"state must have shape (*B, {dim}) ({layout}), got {shape}")
 
 
+def _check_terms(terms: Tensor, state: Tensor, width: int, what: str) -> None:
+    if not isinstance(terms, Tensor) or terms.shape != state.shape[:-1] + (width,):
+        shape = tuple(terms.shape) if isinstance(terms, Tensor) else type(terms).__name__
+        raise ValueError(
+            f"terms must have shape {(*state.shape[:-1], width)} ({what} of each state), "
+            f"got {shape}"
+        )
+
+
 class PoseFrame:
     """A body pose read from a state (module docstring). Compared by equality of spaces.
 
@@ -109,12 +118,25 @@ class PoseFrame:
         """R ``(*B, 3, 3)`` (body → world) and p ``(*B, 3)`` of ``state`` ``(*B, n)``."""
         raise NotImplementedError
 
-    def to_body(self, state: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    def shared_terms(self, state: Tensor) -> Tensor | None:
+        """What :meth:`to_body` computes from the pose alone, for the K points to share:
+        ``(*B, t)``, or None where there is nothing worth sharing (the default).
+
+        A caller that evaluates many points of one state in separate rows (the filter's
+        packed update: one row per measured landmark) computes these once per state and
+        passes each row its state's, instead of every row computing its own.
+        """
+        return None
+
+    def to_body(
+        self, state: Tensor, points: Tensor, terms: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """q = Rᵀ(m − p) and ∂q/∂pose.
 
         Args:
             state: ``(*B, n)``.
             points: world points m, ``(K, 3)`` or ``(*B, K, 3)``.
+            terms: :meth:`shared_terms` of ``state`` ``(*B, t)``; None: computed here.
 
         Returns:
             ``(q (*B, K, 3), ∂q/∂pose (*B, K, 3, e))``.
@@ -172,10 +194,21 @@ class PlanarFrame(PoseFrame):
         x, y, theta = self._xyt(state)
         return yaw_rotation(theta[..., 0]), torch.cat((x, y, torch.zeros_like(x)), -1)
 
-    def to_body(self, state: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    def shared_terms(self, state: Tensor) -> Tensor:
+        """(cos θ, sin θ) ``(*B, 2)`` of ``state`` ``(*B, n)``."""
+        theta = self._xyt(state)[2]
+        return torch.cat((torch.cos(theta), torch.sin(theta)), -1)
+
+    def to_body(
+        self, state: Tensor, points: Tensor, terms: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         # Elementwise: c, s and the offsets are (*B, K); no tiny matmuls.
         x, y, theta = self._xyt(state)
-        c, s = torch.cos(theta), torch.sin(theta)
+        if terms is None:
+            c, s = torch.cos(theta), torch.sin(theta)
+        else:
+            _check_terms(terms, state, 2, "(cos θ, sin θ)")
+            c, s = terms[..., 0:1], terms[..., 1:2]
         dx, dy = points[..., 0] - x, points[..., 1] - y
         q_x, q_y = c * dx + s * dy, -s * dx + c * dy
         q = torch.stack((q_x, q_y, points[..., 2].expand_as(q_x)), -1)
@@ -243,7 +276,11 @@ class SE3Frame(PoseFrame):
         top = state[..., :12].reshape(*state.shape[:-1], 3, 4)
         return top[..., :3], top[..., 3]
 
-    def to_body(self, state: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    def to_body(
+        self, state: Tensor, points: Tensor, terms: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        if terms is not None:
+            raise ValueError("an SE(3) frame has no shared terms (R and p are state entries)")
         rot, pos = self.pose(state)
         q = torch.einsum("...ji,...kj->...ki", rot, points - pos[..., None, :])
         hat = so3.hat(q)

@@ -279,6 +279,24 @@ class ObservationModel(Model, register=False):
         z, jac = self.jacobian(state, index)
         return z, jac, self.valid(state, index)
 
+    def predict_rows(
+        self, state: Tensor, sample: Tensor, index: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`predict` at N rows of a batch of states: row r evaluates the blocks
+        ``index[r]`` at ``state[sample[r]]`` (the filter's packed update, one row per
+        measured block). By default ``predict(state[sample], index)``; models override it
+        to compute what the rows of one sample share once per sample.
+
+        Args:
+            state: ``(B, n)``.
+            sample: each row's sample, long ``(N,)``.
+            index: each row's block indices, long ``(N, K')``.
+
+        Returns:
+            ``(z (N, K', m), H (N, K', m, d), valid (N, K'))``.
+        """
+        return self.predict(state.index_select(0, sample), index)
+
     def valid(self, state: Tensor, index: Tensor | None = None) -> Tensor:
         """Where the prediction at ``state`` may be used in an update.
 

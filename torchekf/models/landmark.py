@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from torchekf.frames import Mount, PoseFrame, pose_frame
+from torchekf.inductor_hints import computed_once
 from torchekf.manifolds import Manifold
 from torchekf.models.base import ObservationModel, check_landmarks
 from torchekf.parameters import Calibration
@@ -211,17 +212,20 @@ class LandmarkSensor(ObservationModel, register=False):
             landmarks = torch.cat((landmarks, torch.zeros_like(landmarks[..., :1])), -1)
         return landmarks
 
-    def sensor_points(self, state: Tensor, landmarks: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def sensor_points(
+        self, state: Tensor, landmarks: Tensor, terms: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """World points in the sensor frame and the chain's Jacobian factors.
 
         Args:
             state: ``(*B, n)``.
             landmarks: world points ``(K, 3)`` or ``(*B, K, 3)``.
+            terms: the frame's ``shared_terms`` of ``state``; None: computed here.
 
         Returns:
             ``(p_s (*B, K, 3), ∂q/∂pose (*B, K, 3, e), ∂p_s/∂q (3, 3))``.
         """
-        q, dq = self.frame.to_body(state, landmarks)
+        q, dq = self.frame.to_body(state, landmarks, terms)
         p_s, to_sensor = self.mount.to_sensor(q)
         return p_s, dq, to_sensor
 
@@ -232,6 +236,7 @@ class LandmarkSensor(ObservationModel, register=False):
         index: Tensor | None = None,
         *,
         landmark_jacobian: bool = True,
+        terms: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """Predicted measurements, their Jacobians w.r.t. state and landmark, validity.
 
@@ -240,12 +245,14 @@ class LandmarkSensor(ObservationModel, register=False):
             landmarks: ``(K, w)`` or per sample ``(*B, K, w)``; None = the map.
             index: optional block indices ``(B, K')`` into the landmarks.
             landmark_jacobian: also compute H_m (None otherwise).
+            terms: the frame's ``shared_terms`` of ``state`` ``(*B, t)``; None: computed
+                here.
 
         Returns:
             ``(z (*B, K, m), H_x (*B, K, m, d), H_m (*B, K, m, w), valid (*B, K))``.
         """
         points = self._points(landmarks, index)
-        p_s, dq, to_sensor = self.sensor_points(state, points)
+        p_s, dq, to_sensor = self.sensor_points(state, points, terms)
         z, j_proj = self.project_jacobian(p_s)
         chain = mm(j_proj, to_sensor)
         h_x = self.frame.embed(mm(chain, dq), state)
@@ -289,6 +296,26 @@ class LandmarkSensor(ObservationModel, register=False):
     def predict(self, state: Tensor, index: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """``(z, H, valid)`` of the map in one pass (see :meth:`ObservationModel.predict`)."""
         z, h_x, _, valid = self.measure(state, None, index, landmark_jacobian=False)
+        return z, h_x, valid
+
+    def predict_rows(
+        self, state: Tensor, sample: Tensor, index: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`predict` at rows of ``state`` (see :meth:`ObservationModel.predict_rows`):
+        the frame's shared terms (planar: cos θ, sin θ) once per sample, not per row.
+
+        Args: state ``(B, n)``, sample long ``(N,)``, index long ``(N, K')``.
+        Returns: ``(z (N, K', m), H (N, K', m, d), valid (N, K'))``.
+        """
+        if type(self).predict is not LandmarkSensor.predict:
+            # A subclass's own predict is what the rows must evaluate.
+            return super().predict_rows(state, sample, index)
+        terms = self.frame.shared_terms(state)
+        if terms is not None:
+            # Stored once per sample under torch.compile, not recomputed in every row.
+            terms = computed_once(terms).index_select(0, sample)
+        rows = state.index_select(0, sample)
+        z, h_x, _, valid = self.measure(rows, None, index, landmark_jacobian=False, terms=terms)
         return z, h_x, valid
 
     def valid(self, state: Tensor, index: Tensor | None = None) -> Tensor:
