@@ -260,18 +260,39 @@ def test_the_schedules_rows_are_each_steps_measurements_padded_with_zeros():
             assert not rows[~live].any() and not blocks[~live].any()
 
 
-@pytest.mark.parametrize("layout", ["no mask", "mask", "mask, strided z", "mask, overflowing sum"])
-def test_measured_triples_are_the_measured_blocks_of_the_run(layout):
+LAYOUTS = ["no mask", "mask", "mask, strided z", "mask, overflowing sum"]
+# 12 blocks: a mask moves as int32 words where its rows are aligned words (also at a
+# storage offset), as bools where not (a strided view, a misaligned offset); 9 blocks:
+# as bools.
+MASKS = ["plain", "at an offset", "misaligned", "a strided view"]
+
+
+@pytest.mark.parametrize(
+    "layout, blocks, mask_kind",
+    [(layout, 9, "plain") for layout in LAYOUTS]
+    + [("no mask", 12, "plain")]
+    + [("mask", 12, kind) for kind in MASKS],
+)
+def test_measured_triples_are_the_measured_blocks_of_the_run(layout, blocks, mask_kind):
     """The schedule's (t, b, k) triples, which test finiteness only at the masked blocks,
     are exactly where :func:`measured_blocks` is true, in (t, b, k) order; a masked block
     with a non-finite entry is not measured. Finite entries whose sum overflows to inf
     (the quick test of all of them at once) are all measured."""
     gen = torch.Generator().manual_seed(2)
-    z = torch.randn(5, 7, 9, 3, generator=gen, dtype=torch.float64)
+    z = torch.randn(5, 7, blocks, 3, generator=gen, dtype=torch.float64)
     z[0, 1, 2, 0] = float("nan")
     z[3, 6, 8, 2] = float("inf")
     z[z[..., 0] > 1.2] = float("nan")  # unmeasured blocks, some of them masked
-    mask = None if layout == "no mask" else torch.rand(5, 7, 9, generator=gen) < 0.5
+    whole = torch.rand(6, 7, blocks + 4, generator=gen) < 0.5
+    flat = whole[:, :, :blocks].contiguous()
+    mask = {
+        "plain": flat[:5],
+        "at an offset": flat[1:],
+        "misaligned": flat.view(-1)[1 : 1 + 5 * 7 * blocks].view(5, 7, blocks),
+        "a strided view": whole[:5, :, 2 : blocks + 2],
+    }[mask_kind]
+    assert mask.is_contiguous() == (mask_kind != "a strided view")
+    mask = None if layout == "no mask" else mask
     if mask is not None:
         mask[0, 1, 2] = mask[3, 6, 8] = True
     if layout == "mask, strided z":

@@ -663,7 +663,7 @@ def _measured_rows(
     measured = torch.isfinite(measurement).all(-1) if mask is None else mask
     # nonzero of a (T, B, K) transposed view reads it in (T, B, K) order, strided: a
     # contiguous copy first is faster (half the time at B = 4096, T = 100, K = 60).
-    triples = torch.nonzero(measured.transpose(0, 1).contiguous())
+    triples = torch.nonzero(_steps_first(measured))
     t, b, k = triples.unbind(-1)
     if measurement.is_contiguous():
         # One flat row index: cheaper than indexing with three index tensors.
@@ -680,6 +680,17 @@ def _measured_rows(
     if bool(finite.all()):
         return triples, entries, measured
     return triples[finite], entries[finite], None
+
+
+def _steps_first(flags: Tensor) -> Tensor:
+    """A contiguous ``(T, B, K)`` copy of bool ``flags`` ``(B, T, K)``. Where each
+    sample-step's K flags are whole 4-byte words (K a multiple of 4, aligned), they move
+    as K/4 int32 words: a transposed copy of a quarter as many elements (B = 4096,
+    T = 100, K = 60: 9.7 against 14.5 ms; with the nonzero, 29 against 34 ms)."""
+    if flags.is_contiguous() and flags.shape[-1] % 4 == 0 and flags.storage_offset() % 4 == 0:
+        words = flags.view(torch.int32).transpose(0, 1).contiguous()
+        return words.view(torch.bool)
+    return flags.transpose(0, 1).contiguous()
 
 
 def _flat_block_index(t: Tensor, b: Tensor, k: Tensor, steps: int, blocks: int) -> Tensor:
