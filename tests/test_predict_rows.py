@@ -52,6 +52,8 @@ def outputs_and_gradients(fn, model, state):
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
 @pytest.mark.parametrize("case", range(3), ids=MODELS)
 def test_predict_rows_is_predict_at_the_gathered_states(case, compiled):
+    # Without gradients the rows share their sample's terms; with gradients each row
+    # computes its own, so that the gradients are predict's bit for bit (eager).
     _, model, state = models()[case]
 
     def rows(x):
@@ -60,20 +62,37 @@ def test_predict_rows_is_predict_at_the_gathered_states(case, compiled):
     def gathered(x):
         return model.predict(x[SAMPLE], INDEX)
 
-    got = outputs_and_gradients(torch.compile(rows) if compiled else rows, model, state)
-    want = outputs_and_gradients(gathered, model, state)
-    for a, b in zip(got[0], want[0]):
+    run = torch.compile(rows) if compiled else rows
+    with torch.no_grad():
+        got, want = run(state), gathered(state)
+    recorded = outputs_and_gradients(run, model, state)
+    expected = outputs_and_gradients(gathered, model, state)
+    pairs = [*zip(got, want), *zip(recorded[0], expected[0]), *zip(recorded[1], expected[1])]
+    for a, b in pairs:
         assert a.shape == b.shape
         if compiled:
             # Inductor may order a sum's terms differently from eager.
-            assert torch.allclose(a.double(), b.double(), rtol=1e-12, atol=1e-12)
+            scale = max(1.0, float(b.detach().abs().max())) if b.is_floating_point() else 1.0
+            assert torch.allclose(a.double(), b.double(), rtol=1e-12, atol=1e-12 * scale)
         else:
             assert torch.equal(a, b)
-    for a, b in zip(got[1], want[1]):
-        # A shared term's gradient sums its rows' before the chain rule goes on (the
-        # backward of the gather): the same sum in another order.
-        assert a.shape == b.shape
-        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
+def test_rows_share_their_samples_terms_only_without_gradients(monkeypatch):
+    _, model, state = models()[0]
+    calls = []
+    original = type(model.frame).shared_terms
+
+    def counted(frame, x):
+        calls.append(x.shape)
+        return original(frame, x)
+
+    monkeypatch.setattr(type(model.frame), "shared_terms", counted)
+    with torch.no_grad():
+        model.predict_rows(state, SAMPLE, INDEX)
+    assert calls == [state.shape]
+    model.predict_rows(state.requires_grad_(), SAMPLE, INDEX)
+    assert calls == [state.shape]
 
 
 def test_a_subclass_that_overrides_predict_keeps_it_in_its_rows():

@@ -302,7 +302,14 @@ class LandmarkSensor(ObservationModel, register=False):
         self, state: Tensor, sample: Tensor, index: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`predict` at rows of ``state`` (see :meth:`ObservationModel.predict_rows`):
-        the frame's shared terms (planar: cos θ, sin θ) once per sample, not per row.
+        without gradients recorded, the frame's shared terms (planar: cos θ, sin θ) once
+        per sample, not per row.
+
+        With gradients recorded each row computes its own, as :meth:`predict` does: the
+        gradient of a shared term sums its rows' gradients before the chain rule goes on,
+        the same sum in another order, and in float32 the default scenario's L-BFGS path
+        followed those last bits to a trial point whose update diverged (the fit stopped
+        at epoch 1); with the per-row terms it learns float64's values.
 
         Args: state ``(B, n)``, sample long ``(N,)``, index long ``(N, K')``.
         Returns: ``(z (N, K', m), H (N, K', m, d), valid (N, K'))``.
@@ -310,7 +317,7 @@ class LandmarkSensor(ObservationModel, register=False):
         if type(self).predict is not LandmarkSensor.predict:
             # A subclass's own predict is what the rows must evaluate.
             return super().predict_rows(state, sample, index)
-        terms = self.frame.shared_terms(state)
+        terms = None if torch.is_grad_enabled() else self.frame.shared_terms(state)
         if terms is not None:
             # Stored once per sample under torch.compile, not recomputed in every row.
             terms = computed_once(terms).index_select(0, sample)
