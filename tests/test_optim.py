@@ -9,6 +9,8 @@ import math
 import pytest
 import torch
 
+import torchekf.optim as optim
+from torchekf.errors import FilterDivergenceError
 from torchekf.optim import (
     LBFGS,
     LinePoint,
@@ -193,6 +195,61 @@ def test_checkpoint_resume_continues_the_same_iterates():
     fresh.step(closure)
     assert not torch.equal(first, straight)
     assert torch.equal(x.detach(), straight)
+
+
+def diverging_quadratic(limit: float, calls: list):
+    """½ Σ (x − 3)², whose 'filter' diverges (raises) where some x_i > ``limit``; every
+    evaluated x is appended to ``calls``."""
+
+    def loss(x):
+        calls.append(x.detach().clone())
+        if bool((x > limit).any()):
+            raise FilterDivergenceError("the predicted covariance P", [0], 1, False)
+        return 0.5 * ((x - 3.0) ** 2).sum()
+
+    return loss
+
+
+def test_a_diverged_trial_shrinks_the_step():
+    """The first trial step (lr 10: x = 10) lies where the filter diverges: the search
+    treats it as φ = +∞, shrinks the step and reaches the minimum x = 3, which lies
+    inside the region that evaluates; the parameters never stay at a diverged point.
+    torch's strong-Wolfe search lets the error end the fit."""
+    calls = []
+    x, opt = fit(
+        diverging_quadratic(3.5, calls),
+        torch.zeros(2, dtype=torch.float64),
+        max_iter=20,
+        lr=10.0,
+        line_search_fn="approximate_wolfe",
+    )
+    assert x.tolist() == pytest.approx([3.0, 3.0], abs=1e-9)
+    diverged = sum(bool((c > 3.5).any()) for c in calls)
+    assert diverged >= 1
+    assert opt.state[opt._params[0]]["diverged_trials"] == diverged
+    with pytest.raises(FilterDivergenceError):
+        fit(
+            diverging_quadratic(3.5, []),
+            torch.zeros(2, dtype=torch.float64),
+            max_iter=20,
+            lr=10.0,
+            line_search_fn="strong_wolfe",
+        )
+
+
+def test_a_diverged_start_or_several_processes_still_raise(monkeypatch):
+    """Divergence at the current parameters is the fit's error, not a trial's; under
+    several processes a trial's divergence raises too (the ranks must stay in step)."""
+    with pytest.raises(FilterDivergenceError):
+        fit(diverging_quadratic(-1.0, []), torch.zeros(2), line_search_fn="approximate_wolfe")
+    monkeypatch.setattr(optim, "_several_processes", lambda: True)
+    with pytest.raises(FilterDivergenceError):
+        fit(
+            diverging_quadratic(3.5, []),
+            torch.zeros(2, dtype=torch.float64),
+            lr=10.0,
+            line_search_fn="approximate_wolfe",
+        )
 
 
 def test_bad_arguments():

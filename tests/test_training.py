@@ -356,6 +356,48 @@ def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
     assert history[-3] != before  # ... was the first one: the one before it moved
 
 
+def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch):
+    """The fit's first line-search trial raises FilterDivergenceError (as a float32
+    update that lost definiteness does): with the approximate Wolfe search the trial is a
+    wall, the search shrinks the step, and the fit reaches the values of a fit without
+    the failure (the same maximum-likelihood estimate)."""
+    from torchekf.errors import FilterDivergenceError
+    from torchekf.filter import ExtendedKalmanFilter
+
+    args = (
+        "--data.simulation.num_sequences",
+        "16",
+        "--data.simulation.num_steps",
+        "40",
+        "--data.num_val_sequences",
+        "4",
+        "--trainer.max_epochs",
+        "40",
+        "--model.optimizer",
+        "{name: lbfgs, lr: 1.0, max_iter: 20, history_size: 20, line_search: approximate_wolfe}",
+    )
+    undisturbed = quiet_fit(LINEAR_CV, tmp_path / "a", *args).model
+    forward = ExtendedKalmanFilter.forward
+    calls = []
+
+    def failing_once(self, *a, **k):
+        if torch.is_grad_enabled():
+            calls.append(None)
+            if len(calls) == 2:  # the first trial step (call 1: the starting point)
+                raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
+        return forward(self, *a, **k)
+
+    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
+    disturbed = quiet_fit(LINEAR_CV, tmp_path / "b", *args).model
+    inner = disturbed.trainer.optimizers[0]
+    assert inner.state[inner._params[0]]["diverged_trials"] == 1
+    assert len(calls) > 2
+    learned, reference = disturbed.history[-1], undisturbed.history[-1]
+    assert learned.keys() == reference.keys()
+    for name in reference:
+        assert learned[name] == pytest.approx(reference[name], rel=1e-4), name
+
+
 def test_standard_errors_rows_per_pass_must_be_a_positive_integer(tmp_path):
     with pytest.raises(ConfigError, match="standard_errors_rows_per_pass must be an integer"):
         quiet_fit(

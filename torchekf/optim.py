@@ -18,6 +18,12 @@ and accept any step that meets these or the (weak) Wolfe conditions
 ``φ(t) ≤ φ(0) + δ t φ'(0)``, ``φ'(t) ≥ σ φ'(0)``. The defaults δ = 0.1, σ = 0.9 and
 ε_rel = 1e-6 are Hager and Zhang's.
 
+A trial step at which the filter diverges — the closure raises
+:class:`~torchekf.errors.FilterDivergenceError`, e.g. a float32 update whose
+I + GᵀG lost definiteness at parameters far along the direction — is a wall, φ(t) = +∞:
+the search shrinks the step toward the last point that descended, as it does for a loss
+above its ceiling, instead of ending the fit (single process only, see :class:`LBFGS`).
+
 :class:`LBFGS` is ``torch.optim.LBFGS`` with ``line_search_fn="approximate_wolfe"``
 added; with ``"strong_wolfe"`` or ``None`` it is torch's optimiser unchanged.
 """
@@ -29,6 +35,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+
+from torchekf.errors import FilterDivergenceError
 
 LINE_SEARCHES = ("strong_wolfe", "approximate_wolfe")
 
@@ -162,6 +170,14 @@ class LBFGS(torch.optim.LBFGS):
     kept when yᵀs > 1e-10, the first step scaled to min(1, 1/‖g‖₁)·lr) and the same
     stopping rules; only the step length along each direction is chosen differently.
     The state is kept under torch's keys, so a checkpoint resumes either way.
+
+    With ``"approximate_wolfe"`` a trial step whose closure raises
+    :class:`~torchekf.errors.FilterDivergenceError` counts as φ = +∞ (module docstring);
+    the parameters are put back and ``state["diverged_trials"]`` counts such steps. The
+    closure at the current parameters (the start of a step) still raises, and so does a
+    trial under several processes (``torch.distributed`` with world size > 1): there
+    every rank must run the same evaluations, in step with the others' collectives,
+    and a rank that skipped one would pair its next all-reduce with the others' last.
     """
 
     def __init__(
@@ -257,7 +273,14 @@ class LBFGS(torch.optim.LBFGS):
 
             def evaluate(step: float, d: torch.Tensor = d, start: list = start) -> LinePoint:
                 # torch's helper: parameters to start + step·d, closure, parameters back.
-                value, g = self._directional_evaluate(closure, start, step, d)
+                try:
+                    value, g = self._directional_evaluate(closure, start, step, d)
+                except FilterDivergenceError:
+                    if _several_processes():
+                        raise
+                    self._set_param(start)
+                    state["diverged_trials"] = state.get("diverged_trials", 0) + 1
+                    return LinePoint(step, math.inf, torch.full_like(d, math.nan), math.inf)
                 return LinePoint(step, value, g, float(g.double().dot(d.double())))
 
             found, used = approximate_wolfe_search(
@@ -291,3 +314,9 @@ class LBFGS(torch.optim.LBFGS):
             prev_loss=prev_loss,
         )
         return orig_loss
+
+
+def _several_processes() -> bool:
+    """Whether this process is one of several (``torch.distributed``, world size > 1)."""
+    dist = torch.distributed
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
