@@ -334,21 +334,24 @@ def test_num_threads_option(tmp_path):
         )
 
 
+# linear_cv on 16 sequences of 40 steps (4 held out), up to 40 epochs: L-BFGS converges
+# in a few.
+SMALL_FIT = (
+    "--data.simulation.num_sequences",
+    "16",
+    "--data.simulation.num_steps",
+    "40",
+    "--data.num_val_sequences",
+    "4",
+    "--trainer.max_epochs",
+    "40",
+)
+
+
 def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
     """Full-batch L-BFGS converges in a few epochs on linear_cv; the fit then stops
     instead of running to max_epochs, and it stops exactly after a no-progress epoch."""
-    cli = quiet_fit(
-        LINEAR_CV,
-        tmp_path,
-        "--data.simulation.num_sequences",
-        "16",
-        "--data.simulation.num_steps",
-        "40",
-        "--data.num_val_sequences",
-        "4",
-        "--trainer.max_epochs",
-        "40",
-    )
+    cli = quiet_fit(LINEAR_CV, tmp_path, *SMALL_FIT)
     history = cli.model.history  # row 0: initial values, row e + 1: after epoch e
     assert 3 <= len(history) < 41
     last, before = history[-1], history[-2]
@@ -365,14 +368,7 @@ def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch
     from torchekf.filter import ExtendedKalmanFilter
 
     args = (
-        "--data.simulation.num_sequences",
-        "16",
-        "--data.simulation.num_steps",
-        "40",
-        "--data.num_val_sequences",
-        "4",
-        "--trainer.max_epochs",
-        "40",
+        *SMALL_FIT,
         "--model.optimizer",
         "{name: lbfgs, lr: 1.0, max_iter: 20, history_size: 20, line_search: approximate_wolfe}",
     )
