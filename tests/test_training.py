@@ -359,11 +359,11 @@ def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
     assert history[-3] != before  # ... was the first one: the one before it moved
 
 
-def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch):
+def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch, capsys):
     """The fit's first line-search trial raises FilterDivergenceError (as a float32
     update that lost definiteness does): with the approximate Wolfe search the trial is a
     wall, the search shrinks the step, and the fit reaches the values of a fit without
-    the failure (the same maximum-likelihood estimate)."""
+    the failure (the same maximum-likelihood estimate); epoch 0 reports the trial."""
     from torchekf.errors import FilterDivergenceError
     from torchekf.filter import ExtendedKalmanFilter
 
@@ -383,8 +383,14 @@ def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch
                 raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
         return forward(self, *a, **k)
 
+    assert "made the filter diverge" not in capsys.readouterr().out
     monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
     disturbed = quiet_fit(LINEAR_CV, tmp_path / "b", *args).model
+    out = capsys.readouterr().out.splitlines()
+    reports = [line for line in out if "made the filter diverge" in line]
+    assert reports == [
+        "epoch 0: 1 line-search trial(s) made the filter diverge; the search stepped back from them"
+    ]
     inner = disturbed.trainer.optimizers[0]
     assert inner.state[inner._params[0]]["diverged_trials"] == 1
     assert len(calls) > 2

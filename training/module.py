@@ -238,6 +238,8 @@ class EKFLearner(L.LightningModule):
         self.history: list[dict[str, float]] = [dict(self.initial_values)]
         # The learnable parameters at the start of the last epoch (on_train_epoch_start).
         self._epoch_start: torch.Tensor | None = None
+        # Diverged line-search trials already reported (torchekf.optim.LBFGS's count).
+        self._diverged_seen = 0
 
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
@@ -396,6 +398,23 @@ class EKFLearner(L.LightningModule):
         self.log_dict({k: float(v) for k, v in values.items()}, batch_size=1)
         shown = ", ".join(f"{k}={v:.5g}" for k, v in values.items())
         self.print(f"epoch {self.current_epoch}: {shown}")
+        self._report_diverged_trials()
+
+    def _report_diverged_trials(self) -> None:
+        """Print how many of the epoch's line-search trials made the filter diverge (the
+        approximate Wolfe search steps back from them, :mod:`torchekf.optim`)."""
+        optimizer = self.optimizers()
+        inner = getattr(optimizer, "optimizer", optimizer)
+        params = getattr(inner, "_params", None)
+        count = inner.state.get(params[0], {}).get("diverged_trials", 0) if params else 0
+        if count < self._diverged_seen:
+            self._diverged_seen = 0  # the optimiser's state was cleared (the gates started)
+        if count > self._diverged_seen:
+            self.print(
+                f"epoch {self.current_epoch}: {count - self._diverged_seen} line-search "
+                "trial(s) made the filter diverge; the search stepped back from them"
+            )
+        self._diverged_seen = count
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         spec = self.optimizer_spec
@@ -449,12 +468,14 @@ class EKFLearner(L.LightningModule):
         checkpoint["torchekf_history"] = self.history
         checkpoint["torchekf_epoch_start"] = self._epoch_start
         checkpoint["torchekf_gates_from"] = self._gates_from
+        checkpoint["torchekf_diverged_seen"] = self._diverged_seen
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.dt = checkpoint.get("torchekf_dt")
         self.history = list(checkpoint.get("torchekf_history", self.history))
         self._epoch_start = checkpoint.get("torchekf_epoch_start")
         self._gates_from = checkpoint.get("torchekf_gates_from")
+        self._diverged_seen = checkpoint.get("torchekf_diverged_seen", 0)
 
     def on_fit_end(self) -> None:
         # Trainer.log_dir is a collective under DDP: every rank asks, then only rank 0
