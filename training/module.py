@@ -352,8 +352,7 @@ class EKFLearner(L.LightningModule):
         """Full-batch L-BFGS: an epoch that left every parameter unchanged (by 1e-6) made
         no progress — its line searches found no decrease — and so would every later
         one: the fit has converged and stops instead of spending more epochs."""
-        optimizer = self.optimizers()
-        inner = getattr(optimizer, "optimizer", optimizer)
+        inner = self._torch_optimizer()
         if self.gate_from_epoch == "converged":
             self.ekf.gating = self._gates_from is not None
         else:
@@ -400,13 +399,22 @@ class EKFLearner(L.LightningModule):
         self.print(f"epoch {self.current_epoch}: {shown}")
         self._report_diverged_trials()
 
+    def _torch_optimizer(self) -> torch.optim.Optimizer:
+        """The torch optimiser inside Lightning's wrapper."""
+        optimizer = self.optimizers()
+        return getattr(optimizer, "optimizer", optimizer)
+
+    def _diverged_trials(self) -> int:
+        """The optimiser's count of diverged line-search trials (torchekf.optim.LBFGS; 0
+        for the others)."""
+        inner = self._torch_optimizer()
+        params = getattr(inner, "_params", None)
+        return inner.state.get(params[0], {}).get("diverged_trials", 0) if params else 0
+
     def _report_diverged_trials(self) -> None:
         """Print how many of the epoch's line-search trials made the filter diverge (the
         approximate Wolfe search steps back from them, :mod:`torchekf.optim`)."""
-        optimizer = self.optimizers()
-        inner = getattr(optimizer, "optimizer", optimizer)
-        params = getattr(inner, "_params", None)
-        count = inner.state.get(params[0], {}).get("diverged_trials", 0) if params else 0
+        count = self._diverged_trials()
         if count < self._diverged_seen:
             self._diverged_seen = 0  # the optimiser's state was cleared (the gates started)
         if count > self._diverged_seen:
@@ -468,7 +476,9 @@ class EKFLearner(L.LightningModule):
         checkpoint["torchekf_history"] = self.history
         checkpoint["torchekf_epoch_start"] = self._epoch_start
         checkpoint["torchekf_gates_from"] = self._gates_from
-        checkpoint["torchekf_diverged_seen"] = self._diverged_seen
+        # This epoch's trials are in the saved optimiser state and are reported by
+        # on_train_epoch_end, after this: a resume must not report them again.
+        checkpoint["torchekf_diverged_seen"] = self._diverged_trials()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.dt = checkpoint.get("torchekf_dt")
