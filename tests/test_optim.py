@@ -210,46 +210,45 @@ def diverging_quadratic(limit: float, calls: list):
     return loss
 
 
-def test_a_diverged_trial_shrinks_the_step():
-    """The first trial step (lr 10: x = 10) lies where the filter diverges: the search
-    treats it as φ = +∞, shrinks the step and reaches the minimum x = 3, which lies
-    inside the region that evaluates; the parameters never stay at a diverged point.
-    torch's strong-Wolfe search lets the error end the fit."""
+@pytest.mark.parametrize("search", ["approximate_wolfe", "strong_wolfe"])
+def test_a_diverged_trial_shrinks_the_step(search):
+    """The first trial step (lr 10: x = 10 with the approximate Wolfe search, x = 5 with
+    torch's strong-Wolfe one) lies where the filter diverges: either search treats it as
+    φ = +∞, shrinks the step and reaches the minimum x = 3, which lies inside the region
+    that evaluates; the parameters never stay at a diverged point."""
     calls = []
     x, opt = fit(
         diverging_quadratic(3.5, calls),
         torch.zeros(2, dtype=torch.float64),
         max_iter=20,
         lr=10.0,
-        line_search_fn="approximate_wolfe",
+        line_search_fn=search,
     )
     assert x.tolist() == pytest.approx([3.0, 3.0], abs=1e-9)
     diverged = sum(bool((c > 3.5).any()) for c in calls)
     assert diverged >= 1
+    assert bool((calls[1] > 3.5).any())  # calls[0]: the start
     assert opt.state[opt._params[0]]["diverged_trials"] == diverged
-    with pytest.raises(FilterDivergenceError):
-        fit(
-            diverging_quadratic(3.5, []),
-            torch.zeros(2, dtype=torch.float64),
-            max_iter=20,
-            lr=10.0,
-            line_search_fn="strong_wolfe",
-        )
 
 
 def test_a_diverged_start_or_several_processes_still_raise(monkeypatch):
-    """Divergence at the current parameters is the fit's error, not a trial's; under
-    several processes a trial's divergence raises too (the ranks must stay in step)."""
-    with pytest.raises(FilterDivergenceError):
-        fit(diverging_quadratic(-1.0, []), torch.zeros(2), line_search_fn="approximate_wolfe")
+    """Divergence at the current parameters is the fit's error, not a trial's, and so is
+    a step's without a line search; under several processes a trial's divergence raises
+    too (the ranks must stay in step)."""
+    for search in ("approximate_wolfe", "strong_wolfe"):
+        with pytest.raises(FilterDivergenceError):
+            fit(diverging_quadratic(-1.0, []), torch.zeros(2), line_search_fn=search)
+    with pytest.raises(FilterDivergenceError):  # no line search: no step to go back to
+        fit(diverging_quadratic(3.5, []), torch.zeros(2, dtype=torch.float64), lr=10.0)
     monkeypatch.setattr(optim, "_several_processes", lambda: True)
-    with pytest.raises(FilterDivergenceError):
-        fit(
-            diverging_quadratic(3.5, []),
-            torch.zeros(2, dtype=torch.float64),
-            lr=10.0,
-            line_search_fn="approximate_wolfe",
-        )
+    for search in ("approximate_wolfe", "strong_wolfe"):
+        with pytest.raises(FilterDivergenceError):
+            fit(
+                diverging_quadratic(3.5, []),
+                torch.zeros(2, dtype=torch.float64),
+                lr=10.0,
+                line_search_fn=search,
+            )
 
 
 def test_bad_arguments():

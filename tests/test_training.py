@@ -359,18 +359,20 @@ def test_fit_stops_after_an_epoch_that_moves_no_parameter(tmp_path):
     assert history[-3] != before  # ... was the first one: the one before it moved
 
 
-def test_a_diverged_line_search_trial_does_not_end_the_fit(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("search", ["approximate_wolfe", "strong_wolfe"])
+def test_a_diverged_line_search_trial_does_not_end_the_fit(search, tmp_path, monkeypatch, capsys):
     """The fit's first line-search trial raises FilterDivergenceError (as a float32
-    update that lost definiteness does): with the approximate Wolfe search the trial is a
-    wall, the search shrinks the step, and the fit reaches the values of a fit without
-    the failure (the same maximum-likelihood estimate); epoch 0 reports the trial."""
+    update that lost definiteness does): with either line search (strong Wolfe is
+    float64's default, approximate Wolfe float32's) the trial is a wall, the search
+    shrinks the step, and the fit reaches the values of a fit without the failure (the
+    same maximum-likelihood estimate); epoch 0 reports the trial."""
     from torchekf.errors import FilterDivergenceError
     from torchekf.filter import ExtendedKalmanFilter
 
     args = (
         *SMALL_FIT,
         "--model.optimizer",
-        "{name: lbfgs, lr: 1.0, max_iter: 20, history_size: 20, line_search: approximate_wolfe}",
+        f"{{name: lbfgs, lr: 1.0, max_iter: 20, history_size: 20, line_search: {search}}}",
     )
     undisturbed = quiet_fit(LINEAR_CV, tmp_path / "a", *args).model
     forward = ExtendedKalmanFilter.forward

@@ -20,12 +20,16 @@ and accept any step that meets these or the (weak) Wolfe conditions
 
 A trial step at which the filter diverges — the closure raises
 :class:`~torchekf.errors.FilterDivergenceError`, e.g. a float32 update whose
-I + GᵀG lost definiteness at parameters far along the direction — is a wall, φ(t) = +∞:
-the search shrinks the step toward the last point that descended, as it does for a loss
-above its ceiling, instead of ending the fit (single process only, see :class:`LBFGS`).
+I + GᵀG lost definiteness at parameters far along the direction — is a wall, φ(t) = +∞,
+in either line search, instead of ending the fit (single process only, see
+:class:`LBFGS`). The approximate Wolfe search shrinks the step toward the last point that
+descended, as it does for a loss above its ceiling. torch's strong-Wolfe search brackets
+the minimum between the last point it accepted and the wall; its cubic step through a
+point with φ = +∞ (and a NaN slope) has no real solution, so it bisects the bracket.
 
 :class:`LBFGS` is ``torch.optim.LBFGS`` with ``line_search_fn="approximate_wolfe"``
-added; with ``"strong_wolfe"`` or ``None`` it is torch's optimiser unchanged.
+added; with ``"strong_wolfe"`` or ``None`` it runs torch's iteration, the same steps
+wherever no trial diverges.
 """
 
 from __future__ import annotations
@@ -171,13 +175,14 @@ class LBFGS(torch.optim.LBFGS):
     stopping rules; only the step length along each direction is chosen differently.
     The state is kept under torch's keys, so a checkpoint resumes either way.
 
-    With ``"approximate_wolfe"`` a trial step whose closure raises
+    With either line search a trial step whose closure raises
     :class:`~torchekf.errors.FilterDivergenceError` counts as φ = +∞ (module docstring);
     the parameters are put back and ``state["diverged_trials"]`` counts such steps. The
     closure at the current parameters (the start of a step) still raises, and so does a
-    trial under several processes (``torch.distributed`` with world size > 1): there
-    every rank must run the same evaluations, in step with the others' collectives,
-    and a rank that skipped one would pair its next all-reduce with the others' last.
+    trial without a line search (``line_search_fn=None``: nothing to step back to) or
+    under several processes (``torch.distributed`` with world size > 1): there every rank
+    must run the same evaluations, in step with the others' collectives, and a rank that
+    skipped one would pair its next all-reduce with the others' last.
     """
 
     def __init__(
@@ -272,15 +277,9 @@ class LBFGS(torch.optim.LBFGS):
             start = self._clone_param()
 
             def evaluate(step: float, d: torch.Tensor = d, start: list = start) -> LinePoint:
-                # torch's helper: parameters to start + step·d, closure, parameters back.
-                try:
-                    value, g = self._directional_evaluate(closure, start, step, d)
-                except FilterDivergenceError:
-                    if _several_processes():
-                        raise
-                    self._set_param(start)
-                    state["diverged_trials"] = state.get("diverged_trials", 0) + 1
-                    return LinePoint(step, math.inf, torch.full_like(d, math.nan), math.inf)
+                value, g = self._directional_evaluate(closure, start, step, d)
+                if not math.isfinite(value):  # a wall: no slope to follow
+                    return LinePoint(step, math.inf, g, math.inf)
                 return LinePoint(step, value, g, float(g.double().dot(d.double())))
 
             found, used = approximate_wolfe_search(
@@ -314,6 +313,21 @@ class LBFGS(torch.optim.LBFGS):
             prev_loss=prev_loss,
         )
         return orig_loss
+
+    def _directional_evaluate(self, closure, x, t, d):
+        """torch's helper for both line searches: the parameters to x + t d, the closure,
+        the parameters back to x; returns ``(φ(t), flat gradient)``. A trial at which the
+        filter diverges returns (+∞, a NaN gradient) and counts in
+        ``state["diverged_trials"]`` (class docstring)."""
+        try:
+            return super()._directional_evaluate(closure, x, t, d)
+        except FilterDivergenceError:
+            if _several_processes():
+                raise
+            self._set_param(x)
+            state = self.state[self._params[0]]
+            state["diverged_trials"] = state.get("diverged_trials", 0) + 1
+            return math.inf, torch.full_like(d, math.nan)
 
 
 def _several_processes() -> bool:
