@@ -78,3 +78,50 @@ def test_resume_without_the_lbfgs_state_differs(tmp_path, uninterrupted):
         if torch.is_floating_point(v)
     )
     assert diff > 1e-8
+
+
+# Lightning's checkpoint callback saves at the end of a training epoch, after the
+# module's epoch-end hook (the report), or, told so, at the end of validation, before it.
+AT_VALIDATION_END = (
+    "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
+    "--trainer.callbacks.save_on_train_epoch_end=false",
+)
+
+
+@pytest.mark.parametrize("saved", [(), AT_VALIDATION_END], ids=["at_epoch_end", "before_report"])
+def test_a_resume_does_not_report_the_diverged_trials_of_an_earlier_epoch(
+    saved, tmp_path, monkeypatch, capsys
+):
+    """Epoch 0's first line-search trial diverges (the filter's forward patched to
+    raise), and the fit stops after that epoch: it reports the trial once, its checkpoint
+    holds the optimiser's count whether it was written before the report or after it, and
+    the resumed fit reports nothing more (a checkpoint written before the report used to
+    hold the count reported so far, 0, and the resumed fit reported epoch 0's trial again
+    at epoch 1)."""
+    from torchekf.errors import FilterDivergenceError
+    from torchekf.filter import ExtendedKalmanFilter
+
+    forward = ExtendedKalmanFilter.forward
+    calls = []
+
+    def failing_once(self, *a, **k):
+        if torch.is_grad_enabled():
+            calls.append(None)
+            if len(calls) == 2:  # the first trial step (call 1: the starting point)
+                raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
+        return forward(self, *a, **k)
+
+    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
+    fit(tmp_path / "a", 1, *saved)
+    monkeypatch.setattr(ExtendedKalmanFilter, "forward", forward)
+    reports = [line for line in capsys.readouterr().out.splitlines() if "diverge" in line]
+    assert reports == [
+        "epoch 0: 1 line-search trial(s) made the filter diverge; the search stepped back from them"
+    ]
+    (ckpt_path,) = (tmp_path / "a").rglob("*.ckpt")
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    assert ckpt["optimizer_states"][0]["state"][0]["diverged_trials"] == 1
+    assert ckpt["torchekf_diverged_seen"] == 1
+    resumed = fit(tmp_path / "b", EPOCHS, *saved, "--ckpt_path", str(ckpt_path))
+    assert "diverge" not in capsys.readouterr().out
+    assert len(resumed.model.history) == EPOCHS + 1
