@@ -196,3 +196,25 @@ def model_outputs(model: MotionModel | ObservationModel, *args) -> dict[str, tor
 def run_npz(ekf, data, **kw):
     """Run ``ekf`` on a data dict of the npz format, every ``meas_<name>`` sensor in it."""
     return run_on_data(ekf, data, **kw)
+
+
+def first_trial_diverges(monkeypatch) -> list[None]:
+    """Patch :meth:`ExtendedKalmanFilter.forward` so that its second call with gradients
+    — a fit's first line-search trial (the first call: the starting point) — raises
+    FilterDivergenceError, as a float32 update that lost definiteness does. Returns the
+    list that gets one entry per call with gradients; ``monkeypatch.undo()`` restores
+    the filter."""
+    from torchekf.errors import FilterDivergenceError
+
+    forward = ExtendedKalmanFilter.forward
+    calls: list[None] = []
+
+    def failing_once(self, *a, **k):
+        if torch.is_grad_enabled():
+            calls.append(None)
+            if len(calls) == 2:
+                raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
+        return forward(self, *a, **k)
+
+    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
+    return calls

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import quiet_fit
+from helpers import first_trial_diverges, quiet_fit
 
 # A resumed fit writes to a directory of its own (so that the two runs' files do not mix),
 # and Lightning says that it will not carry the old directory's checkpoint list over.
@@ -98,22 +98,9 @@ def test_a_resume_does_not_report_the_diverged_trials_of_an_earlier_epoch(
     the resumed fit reports nothing more (a checkpoint written before the report used to
     hold the count reported so far, 0, and the resumed fit reported epoch 0's trial again
     at epoch 1)."""
-    from torchekf.errors import FilterDivergenceError
-    from torchekf.filter import ExtendedKalmanFilter
-
-    forward = ExtendedKalmanFilter.forward
-    calls = []
-
-    def failing_once(self, *a, **k):
-        if torch.is_grad_enabled():
-            calls.append(None)
-            if len(calls) == 2:  # the first trial step (call 1: the starting point)
-                raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
-        return forward(self, *a, **k)
-
-    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
+    first_trial_diverges(monkeypatch)
     fit(tmp_path / "a", 1, *saved)
-    monkeypatch.setattr(ExtendedKalmanFilter, "forward", forward)
+    monkeypatch.undo()
     reports = [line for line in capsys.readouterr().out.splitlines() if "diverge" in line]
     assert reports == [
         "epoch 0: 1 line-search trial(s) made the filter diverge; the search stepped back from them"

@@ -11,7 +11,7 @@ import math
 import pytest
 import torch
 import yaml
-from helpers import CONFIG_DIR, config_paths, quiet_fit, run_npz
+from helpers import CONFIG_DIR, config_paths, first_trial_diverges, quiet_fit, run_npz
 
 from torchekf.io import export_params, load_params, save_data
 from torchekf.report import parameter_values
@@ -366,27 +366,14 @@ def test_a_diverged_line_search_trial_does_not_end_the_fit(search, tmp_path, mon
     float64's default, approximate Wolfe float32's) the trial is a wall, the search
     shrinks the step, and the fit reaches the values of a fit without the failure (the
     same maximum-likelihood estimate); epoch 0 reports the trial."""
-    from torchekf.errors import FilterDivergenceError
-    from torchekf.filter import ExtendedKalmanFilter
-
     args = (
         *SMALL_FIT,
         "--model.optimizer",
         f"{{name: lbfgs, lr: 1.0, max_iter: 20, history_size: 20, line_search: {search}}}",
     )
     undisturbed = quiet_fit(LINEAR_CV, tmp_path / "a", *args).model
-    forward = ExtendedKalmanFilter.forward
-    calls = []
-
-    def failing_once(self, *a, **k):
-        if torch.is_grad_enabled():
-            calls.append(None)
-            if len(calls) == 2:  # the first trial step (call 1: the starting point)
-                raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
-        return forward(self, *a, **k)
-
     assert "made the filter diverge" not in capsys.readouterr().out
-    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
+    calls = first_trial_diverges(monkeypatch)
     disturbed = quiet_fit(LINEAR_CV, tmp_path / "b", *args).model
     out = capsys.readouterr().out.splitlines()
     reports = [line for line in out if "made the filter diverge" in line]
