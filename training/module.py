@@ -413,7 +413,7 @@ class EKFLearner(L.LightningModule):
 
     def _report_diverged_trials(self) -> None:
         """Print how many of the epoch's line-search trials made the filter diverge (the
-        approximate Wolfe search steps back from them, :mod:`torchekf.optim`)."""
+        line search steps back from them, :mod:`torchekf.optim`)."""
         count = self._diverged_trials()
         if count < self._diverged_seen:
             self._diverged_seen = 0  # the optimiser's state was cleared (the gates started)
