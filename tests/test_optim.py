@@ -212,10 +212,10 @@ def diverging_quadratic(limit: float, calls: list):
 
 @pytest.mark.parametrize("search", ["approximate_wolfe", "strong_wolfe"])
 def test_a_diverged_trial_shrinks_the_step(search):
-    """The first trial step (lr 10: x = 10 with the approximate Wolfe search, x = 5 with
-    torch's strong-Wolfe one) lies where the filter diverges: either search treats it as
-    φ = +∞, shrinks the step and reaches the minimum x = 3, which lies inside the region
-    that evaluates; the parameters never stay at a diverged point."""
+    """The first trial step (t = min(1, 1/‖g‖₁)·lr = 10/6 along −g = (3, 3): x = 5, in
+    either search) lies where the filter diverges: either search treats it as φ = +∞,
+    shrinks the step and reaches the minimum x = 3, which lies inside the region that
+    evaluates; the parameters never stay at a diverged point."""
     calls = []
     x, opt = fit(
         diverging_quadratic(3.5, calls),

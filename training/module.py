@@ -476,8 +476,10 @@ class EKFLearner(L.LightningModule):
         checkpoint["torchekf_history"] = self.history
         checkpoint["torchekf_epoch_start"] = self._epoch_start
         checkpoint["torchekf_gates_from"] = self._gates_from
-        # This epoch's trials are in the saved optimiser state and are reported by
-        # on_train_epoch_end, after this: a resume must not report them again.
+        # The optimiser's count, not the count reported so far: the trials are in the
+        # saved optimiser state, and this epoch's report (on_train_epoch_end) may come
+        # after this (a checkpoint at validation's end) or before it (Lightning's default,
+        # at the training epoch's end); either way a resume must not report them again.
         checkpoint["torchekf_diverged_seen"] = self._diverged_trials()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
