@@ -74,6 +74,7 @@ CASES = {
     so3.inverse: ["R"],
     so3.act: ["R", "p3"],
     so3.adjoint: ["R"],
+    so3.orthonormalize: ["R"],
     se3.hat: ["xi6"],
     se3.vee: ["T"],
     se3.exp: ["xi6"],

@@ -280,3 +280,54 @@ def test_log_small_angle_accuracy():
     for t in [1e-12, 1e-9, 1e-6, 1e-3, 0.0099, 0.0101]:
         phi = t * AXES[3]
         torch.testing.assert_close(so3.log(so3.exp(phi)), phi, rtol=1e-12, atol=1e-20)
+
+
+# ---------------------------------------------------------------- orthonormalize
+
+
+def drifted(gen: torch.Generator, size: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotations Q (8, 3, 3) and Q (I + E), E symmetric with ‖E‖₂ = size."""
+    rot = so3.exp(torch.randn(8, 3, generator=gen, dtype=D))
+    sym = torch.randn(8, 3, 3, generator=gen, dtype=D)
+    sym = sym + sym.mT
+    sym = size * sym / torch.linalg.matrix_norm(sym, ord=2)[:, None, None]
+    return rot, rot @ (eye() + sym)
+
+
+def test_orthonormalize_keeps_rotations_and_reaches_the_polar_factor():
+    """A rotation is a fixed point (to rounding); from a drift ‖E‖ = 1e-2 three steps
+    give an orthonormal matrix with det +1 to 1e-14, equal to Q — the polar factor of
+    Q (I + E), E symmetric: the nearest rotation — to 1e-14; each step maps the error
+    ε = ‖R_kᵀR_k − I‖ to ≈ 3/4 ε² (E to −3/2 E², and RᵀR − I ≈ 2E), the quadratic rate
+    the docstring's bound rests on."""
+    gen = torch.Generator().manual_seed(21)
+    rot, near = drifted(gen, 1e-2)
+    torch.testing.assert_close(so3.orthonormalize(rot), rot, atol=1e-15, rtol=0)
+    out = so3.orthonormalize(near)
+    torch.testing.assert_close(out.mT @ out, eye().expand(8, 3, 3), atol=1e-14, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(out), torch.ones(8, dtype=D), atol=1e-14, rtol=0)
+    torch.testing.assert_close(out, rot, atol=1e-14, rtol=0)
+    errors = [
+        float(torch.linalg.matrix_norm(r.mT @ r - eye(), ord=2).max())
+        for r in (so3.orthonormalize(near, steps) for steps in (0, 1, 2))
+    ]
+    assert 1.9e-2 < errors[0] < 2.1e-2
+    for before, after in zip(errors, errors[1:]):
+        assert 0.6 * before**2 < after < 0.9 * before**2, errors
+
+
+def test_orthonormalize_keeps_a_reflection_and_passes_tangent_directions():
+    """The step keeps det's sign (why the simulator tests it on its own); its derivative
+    at a rotation is the identity on tangent directions R δ^ (so gradients through the
+    filter's normalisation of an exactly propagated mean are unchanged), and it removes
+    a symmetric (normal) direction R S to first order."""
+    gen = torch.Generator().manual_seed(22)
+    flip = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=D))
+    rot, _ = drifted(gen, 0.0)
+    torch.testing.assert_close(so3.orthonormalize(rot @ flip), rot @ flip, atol=1e-15, rtol=0)
+    delta = torch.randn(8, 3, generator=gen, dtype=D)
+    sym = torch.randn(8, 3, 3, generator=gen, dtype=D)
+    sym = sym + sym.mT
+    for direction, expected in ((rot @ so3.hat(delta), rot @ so3.hat(delta)), (rot @ sym, 0 * sym)):
+        _, tangent = torch.func.jvp(so3.orthonormalize, (rot,), (direction,))
+        torch.testing.assert_close(tangent, expected, atol=1e-13, rtol=0)

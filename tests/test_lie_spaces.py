@@ -16,6 +16,7 @@ from torchekf.lie_spaces import (
     QuaternionSpace,
     SE3Space,
     SO3Space,
+    rotation_blocks,
     space_from_spec,
 )
 from torchekf.manifolds import VectorSpace
@@ -422,3 +423,21 @@ def test_finite_values_and_gradients_at_zero_and_near_pi(name, angle):
     (grad,) = torch.autograd.grad(err.sum() + y.sum(), delta)
     assert torch.isfinite(err).all() and torch.isfinite(grad).all()
     torch.testing.assert_close(err, delta.detach(), atol=1e-8, rtol=0)
+
+
+def test_rotation_blocks_are_the_rotations_a_point_stores():
+    """SE(3)'s R and SO(3)'s matrix, through nested products in component order; none
+    for vectors and quaternions."""
+    gen = torch.Generator().manual_seed(13)
+    space = nested_space()
+    x = random_point(space, (4,), gen)
+    blocks = rotation_blocks(space, x)
+    pose, imu = x[..., space.ambient_slice("T")], x[..., space.ambient_slice("imu")]
+    inner = imu_space()
+    expected = [SE3Space.rotation(pose), SO3Space.to_matrix(imu[..., inner.ambient_slice("R")])]
+    assert len(blocks) == 2
+    for got, want in zip(blocks, expected):
+        assert torch.equal(got, want)
+        torch.testing.assert_close(got @ got.mT, torch.eye(3).expand(4, 3, 3), atol=1e-14, rtol=0)
+    assert rotation_blocks(QuaternionSpace(), x[..., space.ambient_slice("q")]) == []
+    assert rotation_blocks(VectorSpace(3), torch.zeros(4, 3)) == []

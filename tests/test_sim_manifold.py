@@ -61,6 +61,7 @@ def test_zero_spread_starts_every_sequence_at_the_mean():
         ({"mean": IDENTITY, "spread": [0.1] * 3}, "6 tangent half-widths"),
         ({"mean": IDENTITY, "spread": [0.1, -0.1, 0.1, 0.1, 0.1, 0.1]}, ">= 0"),
         ({"mean": [2.0] + IDENTITY[1:], "spread": [0.1] * 6}, "not a valid point"),
+        ({"mean": [-1.0] + IDENTITY[1:], "spread": [0.1] * 6}, "a reflection"),
         ({"low": [0.0] * 12}, r"missing key\(s\) \['high'\]"),
         ({"low": [1.0] * 12, "high": [0.0] * 12}, "low <= high with 12 values"),
     ],

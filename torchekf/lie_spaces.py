@@ -42,7 +42,14 @@ from torch import Tensor
 from torchekf.lie import quaternion, se3, so3
 from torchekf.manifolds import Manifold, VectorSpace
 
-__all__ = ["SO3Space", "QuaternionSpace", "SE3Space", "ProductSpace", "space_from_spec"]
+__all__ = [
+    "SO3Space",
+    "QuaternionSpace",
+    "SE3Space",
+    "ProductSpace",
+    "rotation_blocks",
+    "space_from_spec",
+]
 
 
 def _check_last(name: str, t: Tensor, size: int, what: str) -> None:
@@ -94,10 +101,9 @@ class SO3Space(_Singleton):
         return so3.log(self.to_matrix(x).mT @ self.to_matrix(y))
 
     def normalize(self, x: Tensor) -> Tensor:
-        """Re-orthonormalise a matrix that has drifted slightly off SO(3).
-
-        Goes through its unit quaternion (Shepperd's method, normalised): smooth near
-        SO(3), exact (up to rounding) on rotations, and the result is orthonormal.
+        """Re-orthonormalise a matrix that has drifted slightly off SO(3): its polar
+        factor by Newton–Schulz steps (:func:`torchekf.lie.so3.orthonormalize`), smooth
+        near SO(3), exact (up to rounding) on rotations.
 
         Args:
             x: ``(*B, 9)``, nearly orthonormal with det > 0.
@@ -105,8 +111,7 @@ class SO3Space(_Singleton):
         Returns:
             ``(*B, 9)``.
         """
-        q = quaternion.from_rotation_matrix(self.to_matrix(x))
-        return self.from_matrix(quaternion.to_rotation_matrix(q))
+        return self.from_matrix(so3.orthonormalize(self.to_matrix(x)))
 
     def spec(self) -> dict:
         return {"type": "so3", "layout": "rotation_matrix_row_major", "perturbation": "right"}
@@ -213,7 +218,7 @@ class SE3Space(_Singleton):
 
     def normalize(self, x: Tensor) -> Tensor:
         """Re-orthonormalise R (as :meth:`SO3Space.normalize`); p is kept."""
-        R = quaternion.to_rotation_matrix(quaternion.from_rotation_matrix(self.rotation(x)))
+        R = so3.orthonormalize(self.rotation(x))
         return self.from_rotation_translation(R, self.translation(x))
 
     def spec(self) -> dict:
@@ -381,6 +386,31 @@ class ProductSpace(Manifold):
 
     def __hash__(self) -> int:
         return hash(("product", self.components))
+
+
+def rotation_blocks(space: Manifold, x: Tensor) -> list[Tensor]:
+    """The rotation matrices that points of ``space`` store: one per :class:`SO3Space`
+    or :class:`SE3Space` component (its R), in the components' order, through nested
+    products; none for other spaces (quaternions are rotations whatever their sign).
+
+    Args:
+        space: the space.
+        x: points ``(*B, space.dim)``.
+
+    Returns:
+        A list of ``(*B, 3, 3)`` matrices.
+    """
+    if isinstance(space, SO3Space):
+        return [SO3Space.to_matrix(x)]
+    if isinstance(space, SE3Space):
+        return [SE3Space.rotation(x)]
+    if isinstance(space, ProductSpace):
+        return [
+            block
+            for name, component in space.components
+            for block in rotation_blocks(component, x[..., space._ambient[name]])
+        ]
+    return []
 
 
 _SINGLETONS: dict[str, type[Manifold]] = {

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from torchekf.filter import ExtendedKalmanFilter, check_dt
+from torchekf.lie_spaces import rotation_blocks
 from torchekf.spec import ConfigError, build_filter, check_keys
 
 __all__ = ["smooth_controls", "simulate", "simulate_from_spec"]
@@ -229,10 +230,13 @@ def _initial_states(
             f"simulation.initial_state.spread must be {d} tangent half-widths >= 0, got "
             f"shape {tuple(spread.shape)}"
         )
-    if not torch.allclose(space.normalize(mean[None])[0], mean, atol=1e-6):
+    # normalize keeps a reflection (an orthonormal block with det −1): its determinant
+    # is tested on its own.
+    proper = all(bool(torch.linalg.det(r) > 0) for r in rotation_blocks(space, mean))
+    if not proper or not torch.allclose(space.normalize(mean[None])[0], mean, atol=1e-6):
         raise ConfigError(
             "simulation.initial_state.mean is not a valid point of the state space (e.g. a "
-            "rotation block that is not orthonormal)"
+            "rotation block that is not orthonormal, or a reflection: det < 0)"
         )
     unit = torch.rand(batch, d, generator=gen, dtype=torch.float64)
     delta = spread * (2 * unit - 1)

@@ -23,6 +23,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from torchekf.small_linalg import matmul
+
 __all__ = [
     "hat",
     "vee",
@@ -36,6 +38,7 @@ __all__ = [
     "inverse",
     "act",
     "adjoint",
+    "orthonormalize",
 ]
 
 # Below this value of theta^2 the Taylor series (8 terms, truncation error < 1e-20) replaces the
@@ -301,4 +304,34 @@ def adjoint(R: Tensor) -> Tensor:
     Returns:
         ``R``, shape ``(*B, 3, 3)``.
     """
+    return R
+
+
+ORTHONORMALIZE_STEPS = 3
+"""Newton–Schulz steps of :func:`orthonormalize`: from a drift ‖E‖ = 1e-2 they reach
+17·(1e-2)⁸ ≈ 2e-15, float64's rounding."""
+
+
+def orthonormalize(R: Tensor, steps: int = ORTHONORMALIZE_STEPS) -> Tensor:
+    """The rotation nearest to a nearly orthonormal matrix (its polar factor), by
+    Newton–Schulz steps ``R_{k+1} = R_k (3 I − R_kᵀ R_k) / 2``.
+
+    For ``R = Q (I + E)`` with Q a rotation and E symmetric (the drift), a step maps E
+    to ≈ −3/2 E²: the error falls as ‖E‖, 1.5 ‖E‖², 3.4 ‖E‖⁴, 17 ‖E‖⁸ over three steps,
+    and a rotation is a fixed point (exact up to rounding). Two 3 × 3 products and two
+    elementwise operations per step, against ≈ 90 operations for a round trip through
+    the unit quaternion: the filter applies it to every new mean.
+    The step keeps the sign of det R: it is for matrices near SO(3) (det > 0, singular
+    values within (0, √3) for convergence), not for projecting arbitrary matrices.
+
+    Args:
+        R: Nearly orthonormal matrices, shape ``(*B, 3, 3)``.
+        steps: how many Newton–Schulz steps.
+
+    Returns:
+        Orthonormal matrices, shape ``(*B, 3, 3)``.
+    """
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    for _ in range(steps):
+        R = matmul(R, 1.5 * eye - 0.5 * matmul(R.mT, R))
     return R
