@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from lightning.pytorch import Callback
 
 from torchekf.extrinsics import EXAMPLE_URDF, extrinsic_from_urdf
 from torchekf.filter import ExtendedKalmanFilter
@@ -204,10 +205,16 @@ def first_trial_diverges(monkeypatch) -> list[None]:
     FilterDivergenceError, as a float32 update that lost definiteness does. Returns the
     list that gets one entry per call with gradients; ``monkeypatch.undo()`` restores
     the filter."""
+    calls: list[None] = []
+    monkeypatch.setattr(ExtendedKalmanFilter, "forward", _failing_once(calls))
+    return calls
+
+
+def _failing_once(calls: list[None]):
+    """:meth:`ExtendedKalmanFilter.forward`, raising at its second call with gradients."""
     from torchekf.errors import FilterDivergenceError
 
     forward = ExtendedKalmanFilter.forward
-    calls: list[None] = []
 
     def failing_once(self, *a, **k):
         if torch.is_grad_enabled():
@@ -216,5 +223,17 @@ def first_trial_diverges(monkeypatch) -> list[None]:
                 raise FilterDivergenceError("I + GᵀG", [3], 16, False, step=7)
         return forward(self, *a, **k)
 
-    monkeypatch.setattr(ExtendedKalmanFilter, "forward", failing_once)
-    return calls
+    return failing_once
+
+
+class FirstTrialDiverges(Callback):
+    """For a fit in another process (``--trainer.callbacks+=helpers.FirstTrialDiverges``,
+    this directory on PYTHONPATH): on rank ``rank`` only, the fit's first line-search
+    trial raises FilterDivergenceError (:func:`first_trial_diverges`)."""
+
+    def __init__(self, rank: int = 0) -> None:
+        self.rank = rank
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if trainer.global_rank == self.rank:
+            ExtendedKalmanFilter.forward = _failing_once([])

@@ -231,6 +231,48 @@ def test_a_diverged_trial_shrinks_the_step(search):
     assert opt.state[opt._params[0]]["diverged_trials"] == diverged
 
 
+def walled_quadratic(limit: float, calls: list):
+    """:func:`diverging_quadratic` whose 'filter' returns the wall instead of raising: a
+    loss of +∞ (with zero gradients), as the training module's all-reduced loss is on
+    every rank where any rank diverged."""
+
+    def loss(x):
+        calls.append(x.detach().clone())
+        if bool((x > limit).any()):
+            return (x * 0.0).sum() + math.inf
+        return 0.5 * ((x - 3.0) ** 2).sum()
+
+    return loss
+
+
+@pytest.mark.parametrize("search", ["approximate_wolfe", "strong_wolfe"])
+def test_a_returned_wall_is_a_diverged_trial_too(search, monkeypatch):
+    """Under several processes a trial's loss of +∞ (the training module's wall) steps
+    back exactly as a raised divergence does in one process: the same trials, the same
+    iterates bit for bit, the same count."""
+    options = dict(max_iter=20, lr=10.0, line_search_fn=search)
+    raised, walled = [], []
+    x_raised, opt_raised = fit(
+        diverging_quadratic(3.5, raised), torch.zeros(2, dtype=torch.float64), **options
+    )
+    monkeypatch.setattr(optim, "_several_processes", lambda: True)
+    x_walled, opt_walled = fit(
+        walled_quadratic(3.5, walled), torch.zeros(2, dtype=torch.float64), **options
+    )
+    assert torch.equal(x_walled, x_raised)
+    assert len(walled) == len(raised) and all(map(torch.equal, walled, raised))
+    count = opt_walled.state[opt_walled._params[0]]["diverged_trials"]
+    assert count == opt_raised.state[opt_raised._params[0]]["diverged_trials"] >= 1
+
+
+def test_a_wall_at_the_start_of_a_step_is_an_error():
+    """No point to step back to: a ValueError naming the start, in either search (and
+    without one)."""
+    for search in ("approximate_wolfe", "strong_wolfe", None):
+        with pytest.raises(ValueError, match="at the start of an L-BFGS step is inf"):
+            fit(walled_quadratic(-1.0, []), torch.zeros(2), line_search_fn=search)
+
+
 def test_a_diverged_start_or_several_processes_still_raise(monkeypatch):
     """Divergence at the current parameters is the fit's error, not a trial's, and so is
     a step's without a line search; under several processes a trial's divergence raises

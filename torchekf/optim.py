@@ -21,9 +21,11 @@ and accept any step that meets these or the (weak) Wolfe conditions
 A trial step at which the filter diverges — the closure raises
 :class:`~torchekf.errors.FilterDivergenceError`, e.g. a float32 update whose
 I + GᵀG lost definiteness at parameters far along the direction — is a wall, φ(t) = +∞,
-in either line search, instead of ending the fit (single process only, see
-:class:`LBFGS`). The approximate Wolfe search shrinks the step toward the last point that
-descended, as it does for a loss above its ceiling. torch's strong-Wolfe search brackets
+in either line search, instead of ending the fit, and so is a trial whose loss the
+closure returns as inf or NaN (under several processes the training module returns +∞
+on every rank where any rank's filter diverged, see :class:`LBFGS`). The approximate
+Wolfe search shrinks the step toward the last point that descended, as it does for a
+loss above its ceiling. torch's strong-Wolfe search brackets
 the minimum between the last point it accepted and the wall; its cubic step through a
 point with φ = +∞ (and a NaN slope) has no real solution, so it bisects the bracket.
 
@@ -176,13 +178,17 @@ class LBFGS(torch.optim.LBFGS):
     The state is kept under torch's keys, so a checkpoint resumes either way.
 
     With either line search a trial step whose closure raises
-    :class:`~torchekf.errors.FilterDivergenceError` counts as φ = +∞ (module docstring);
-    the parameters are put back and ``state["diverged_trials"]`` counts such steps. The
-    closure at the current parameters (the start of a step) still raises, and so does a
-    trial without a line search (``line_search_fn=None``: nothing to step back to) or
-    under several processes (``torch.distributed`` with world size > 1): there every rank
-    must run the same evaluations, in step with the others' collectives, and a rank that
-    skipped one would pair its next all-reduce with the others' last.
+    :class:`~torchekf.errors.FilterDivergenceError`, or returns a loss that is not
+    finite, counts as φ = +∞ (module docstring); the parameters are put back and
+    ``state["diverged_trials"]`` counts such steps. The closure at the current parameters
+    (the start of a step) still raises, and a non-finite loss there is a ``ValueError``:
+    there is no point to step back to. So does a trial without a line search
+    (``line_search_fn=None``). Under several processes (``torch.distributed`` with world
+    size > 1) a raising closure is not caught: every rank must run the same evaluations,
+    in step with the others' collectives, and a rank that skipped one would pair its next
+    all-reduce with the others' last. There the closure returns the wall instead, the
+    same +∞ on every rank (the training module's all-reduced loss), and every rank's
+    search steps back alike.
     """
 
     def __init__(
@@ -220,6 +226,7 @@ class LBFGS(torch.optim.LBFGS):
     def step(self, closure):  # type: ignore[override]
         """One L-BFGS step (up to ``max_iter`` iterations); ``closure`` re-evaluates the
         loss and its gradients and returns the loss."""
+        closure = _finite_at_the_start(closure)
         if self.line_search_fn != "approximate_wolfe":
             return super().step(closure)
         closure = torch.enable_grad()(closure)
@@ -317,17 +324,44 @@ class LBFGS(torch.optim.LBFGS):
     def _directional_evaluate(self, closure, x, t, d):
         """torch's helper for both line searches: the parameters to x + t d, the closure,
         the parameters back to x; returns ``(φ(t), flat gradient)``. A trial at which the
-        filter diverges returns (+∞, a NaN gradient) and counts in
-        ``state["diverged_trials"]`` (class docstring)."""
+        filter diverges, or whose loss is not finite, returns (+∞, a NaN gradient) and
+        counts in ``state["diverged_trials"]`` (class docstring)."""
         try:
-            return super()._directional_evaluate(closure, x, t, d)
+            value, grad = super()._directional_evaluate(closure, x, t, d)
         except FilterDivergenceError:
             if _several_processes():
                 raise
             self._set_param(x)
-            state = self.state[self._params[0]]
-            state["diverged_trials"] = state.get("diverged_trials", 0) + 1
-            return math.inf, torch.full_like(d, math.nan)
+            return self._wall(d)
+        # torch's helper has put the parameters back already.
+        return (value, grad) if math.isfinite(value) else self._wall(d)
+
+    def _wall(self, d: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """A diverged trial: counted, and (+∞, a NaN gradient) for the line search."""
+        state = self.state[self._params[0]]
+        state["diverged_trials"] = state.get("diverged_trials", 0) + 1
+        return math.inf, torch.full_like(d, math.nan)
+
+
+def _finite_at_the_start(closure: Callable[[], torch.Tensor]) -> Callable[[], torch.Tensor]:
+    """``closure``, raising ``ValueError`` if its first loss — the start of the step,
+    where there is no point to step back to — is not finite."""
+    calls = 0
+
+    def checked() -> torch.Tensor:
+        nonlocal calls
+        loss = closure()
+        calls += 1
+        value = float(loss.detach()) if torch.is_tensor(loss) else float(loss)
+        if calls == 1 and not math.isfinite(value):
+            raise ValueError(
+                f"the loss at the start of an L-BFGS step is {value}: not finite, and "
+                "there is no point to step back to (under several processes: some rank's "
+                "filter diverged at the current parameters)"
+            )
+        return loss
+
+    return checked
 
 
 def _several_processes() -> bool:

@@ -11,6 +11,7 @@ import torch
 
 from torchekf.checks import check_filter_inputs
 from torchekf.consistency import check_consistency, format_consistency
+from torchekf.errors import FilterDivergenceError
 from torchekf.exports import FORMATS as EXPORT_FORMATS
 from torchekf.exports import export_files, export_params_staged
 from torchekf.filter import ExtendedKalmanFilter, FilterResult, temporarily
@@ -240,6 +241,8 @@ class EKFLearner(L.LightningModule):
         self._epoch_start: torch.Tensor | None = None
         # Diverged line-search trials already reported (torchekf.optim.LBFGS's count).
         self._diverged_seen = 0
+        # Training evaluations (closure calls) within the current optimiser step.
+        self._evaluations = 0
 
     def setup(self, stage: str) -> None:
         if self.num_threads is not None:
@@ -275,14 +278,27 @@ class EKFLearner(L.LightningModule):
     def forward(self, batch: dict[str, torch.Tensor]) -> FilterResult:
         return run_filter(self.ekf, batch)
 
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        self._evaluations = 0  # an optimiser step starts: its first evaluation is next
+
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         self.dt = float(batch["dt"].reshape(-1)[0])
+        self._evaluations += 1
         compiled = {"compile_step": True} if self.compile_training else {}
-        with temporarily(self.ekf, **compiled):
-            result = self(batch)
-        loss = filter_loss(self.ekf, result, batch, self.loss_name)
+        diverged = None
+        try:
+            with temporarily(self.ekf, **compiled):
+                result = self(batch)
+        except FilterDivergenceError as err:
+            if self.trainer.world_size == 1:
+                raise  # torchekf.optim.LBFGS steps back from a diverged trial itself
+            # Under DDP the other ranks wait in this evaluation's all-reduces: this rank
+            # joins them with a loss of +∞ (_loss_of_all_ranks).
+            diverged, loss = err, self._wall()
+        else:
+            loss = filter_loss(self.ekf, result, batch, self.loss_name)
         if self.trainer.world_size > 1:
-            loss = self._loss_of_all_ranks(loss, batch["controls"].shape[0])
+            loss = self._loss_of_all_ranks(loss, batch["controls"].shape[0], diverged)
         self.log(
             "train_loss",
             loss,
@@ -300,7 +316,15 @@ class EKFLearner(L.LightningModule):
         with collector_paused():
             super().backward(loss, *args, **kwargs)
 
-    def _loss_of_all_ranks(self, loss: torch.Tensor, count: int) -> torch.Tensor:
+    def _wall(self) -> torch.Tensor:
+        """A loss of +∞ whose gradient is 0 for every learnable parameter (each takes
+        part in the backward pass, as DDP's gradient all-reduce needs)."""
+        params = [p for p in self.ekf.parameters() if p.requires_grad]
+        return torch.stack([p.sum() for p in params]).sum() * 0.0 + math.inf
+
+    def _loss_of_all_ranks(
+        self, loss: torch.Tensor, count: int, diverged: FilterDivergenceError | None = None
+    ) -> torch.Tensor:
         """Several processes (DDP), each filtering its own shard of the training
         sequences (:class:`~training.data.EKFDataModule`): the loss of *all* sequences.
 
@@ -310,9 +334,19 @@ class EKFLearner(L.LightningModule):
         take different steps and their parameters drift apart. The returned tensor has
         the value L and the gradient of W · B_r ℓ_r / B (W ranks), which DDP's averaging
         of the gradients over the ranks turns into ∇L.
+
+        Where some rank's filter diverged (``diverged``: this rank's error) or its loss is
+        not finite, L is not finite on every rank alike. At a line-search trial of
+        :class:`~torchekf.optim.LBFGS` every rank then returns the same wall, +∞, and
+        every rank's search steps back from it, in step with the others. At the start of
+        an optimiser step, or with another optimiser, there is nothing to step back to:
+        every rank raises (the diverged rank its own error), none is left waiting in a
+        collective.
         """
         parts = torch.stack([loss.detach() * count, loss.new_tensor(float(count))])
         total = self.trainer.strategy.reduce(parts, reduce_op="sum")
+        if not math.isfinite(float(total[0])):
+            return self._diverged_on_some_rank(diverged)
         sequences = int(total[1])
         expected = getattr(getattr(self.trainer, "datamodule", None), "train_data", None)
         if expected is not None and sequences != expected["controls"].shape[0]:
@@ -324,6 +358,24 @@ class EKFLearner(L.LightningModule):
             )
         scaled = loss * (self.trainer.world_size * count / sequences)
         return scaled + (total[0] / sequences - scaled).detach()
+
+    def _diverged_on_some_rank(self, diverged: FilterDivergenceError | None) -> torch.Tensor:
+        """The wall (:meth:`_wall`) where the optimiser steps back from it, else the
+        error (:meth:`_loss_of_all_ranks`)."""
+        inner = self._torch_optimizer()
+        steps_back = (
+            isinstance(inner, LBFGS) and inner.line_search_fn is not None and self._evaluations > 1
+        )
+        if steps_back:
+            return self._wall()
+        if diverged is not None:
+            raise diverged
+        where = "the start of an optimiser step" if self._evaluations == 1 else "this evaluation"
+        raise RuntimeError(
+            f"rank {self.global_rank}: the training loss of all {self.trainer.world_size} ranks "
+            f"is not finite at {where}: another rank's filter diverged (its own error "
+            "names the step, sensor and sequences), and there is no point to step back to"
+        )
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         # Eager: a compiled step pays off over the fit's many training evaluations, not
