@@ -1,16 +1,23 @@
 """Multi-process training through Lightning DDP (CPU, gloo): 2 processes, each filtering
 its own shard of the sequences, learn the same values as 1 process."""
 
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
+import pytest
+import torch
 import yaml
 from helpers import first_trial_diverges, quiet_fit
 
+from torchekf.errors import FilterDivergenceError
 from torchekf.io import load_params
+from torchekf.optim import LBFGS
 from torchekf.report import parameter_values
+from training.module import EKFLearner
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -88,3 +95,59 @@ def test_a_trial_that_diverges_on_one_rank_steps_back_on_every_rank(tmp_path, mo
     assert set(one) == set(two)
     for name, value in one.items():
         assert abs(two[name] - value) <= 1e-8 * abs(value), (name, value, two[name])
+
+
+def trainable(learner: EKFLearner) -> list[torch.Tensor]:
+    return [p for p in learner.ekf.parameters() if p.requires_grad]
+
+
+def learner_of_rank(optimizer, evaluations: int, others: float) -> EKFLearner:
+    """A learner on linear_cv standing for rank 0 of 2: the loss's all-reduce adds the
+    other rank's part (its summed loss ``others``, 3 sequences), the optimiser is
+    ``optimizer(params)`` (None: the config's L-BFGS) and this is evaluation
+    ``evaluations`` of the optimiser step."""
+    spec = yaml.safe_load((ROOT / "configs" / "linear_cv.yaml").read_text())["model"]["filter"]
+    learner = EKFLearner(filter=spec)
+    inner = optimizer(trainable(learner)) if optimizer else learner.configure_optimizers()
+
+    def reduce(parts, reduce_op):
+        assert reduce_op == "sum"
+        return parts + parts.new_tensor([others, 3.0])
+
+    strategy = SimpleNamespace(reduce=reduce)
+    learner._trainer = SimpleNamespace(
+        world_size=2, global_rank=0, strategy=strategy, datamodule=None
+    )
+    learner._torch_optimizer = lambda: inner
+    learner._evaluations = evaluations
+    return learner
+
+
+def test_where_a_rank_diverged_every_rank_steps_back_or_every_rank_raises():
+    """The all-reduced loss is not finite (this rank's filter diverged, or another's):
+    at an L-BFGS line-search trial every rank returns the wall, +∞ with zero gradients;
+    at the start of a step, with Adam or with L-BFGS without a line search, every rank
+    raises — the diverged rank its own error, the others one that says so."""
+    own = FilterDivergenceError("the innovation covariance S", [2], 5, False, step=4)
+    for diverged, others in ((own, 1.0), (None, math.inf)):
+        learner = learner_of_rank(None, evaluations=2, others=others)
+        loss = learner._wall() if diverged else learner.ekf.process_noise.matrix().sum()
+        wall = learner._loss_of_all_ranks(loss, 5, diverged)
+        assert float(wall.detach()) == math.inf
+        wall.backward()
+        params = trainable(learner)
+        assert params and all(torch.equal(p.grad, torch.zeros_like(p)) for p in params)
+    cases = [
+        (None, 1),
+        (lambda params: torch.optim.Adam(params, lr=0.1), 3),
+        (lambda params: LBFGS(params, line_search_fn=None), 3),
+    ]
+    for optimizer, evaluations in cases:
+        learner = learner_of_rank(optimizer, evaluations, others=1.0)
+        with pytest.raises(FilterDivergenceError) as raised:
+            learner._loss_of_all_ranks(learner._wall(), 5, own)
+        assert raised.value is own
+        learner = learner_of_rank(optimizer, evaluations, others=math.inf)
+        loss = learner.ekf.process_noise.matrix().sum()
+        with pytest.raises(RuntimeError, match="rank 0: .* another rank's filter diverged"):
+            learner._loss_of_all_ranks(loss, 5, None)
