@@ -149,5 +149,5 @@ def test_where_a_rank_diverged_every_rank_steps_back_or_every_rank_raises():
         assert raised.value is own
         learner = learner_of_rank(optimizer, evaluations, others=math.inf)
         loss = learner.ekf.process_noise.matrix().sum()
-        with pytest.raises(RuntimeError, match="rank 0: .* another rank's filter diverged"):
+        with pytest.raises(RuntimeError, match="rank 0: .* a rank's filter diverged"):
             learner._loss_of_all_ranks(loss, 5, None)

@@ -373,8 +373,9 @@ class EKFLearner(L.LightningModule):
         where = "the start of an optimiser step" if self._evaluations == 1 else "this evaluation"
         raise RuntimeError(
             f"rank {self.global_rank}: the training loss of all {self.trainer.world_size} ranks "
-            f"is not finite at {where}: another rank's filter diverged (its own error "
-            "names the step, sensor and sequences), and there is no point to step back to"
+            f"is not finite at {where}: a rank's filter diverged (that rank's own error "
+            "names the step, sensor and sequences) or its loss is not finite, and there is "
+            "no point to step back to"
         )
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
