@@ -408,7 +408,7 @@ def rotation_blocks(space: Manifold, x: Tensor) -> list[Tensor]:
         return [
             block
             for name, component in space.components
-            for block in rotation_blocks(component, x[..., space._ambient[name]])
+            for block in rotation_blocks(component, x[..., space.ambient_slice(name)])
         ]
     return []
 
