@@ -237,3 +237,31 @@ class FirstTrialDiverges(Callback):
     def setup(self, trainer, pl_module, stage: str) -> None:
         if trainer.global_rank == self.rank:
             ExtendedKalmanFilter.forward = _failing_once([])
+
+
+def _failing_held_out():
+    """:meth:`ExtendedKalmanFilter.forward`, raising at every call without gradients
+    (a held-out pass) as a filter whose update lost definiteness does."""
+    from torchekf.errors import FilterDivergenceError
+
+    forward = ExtendedKalmanFilter.forward
+
+    def failing(self, *a, **k):
+        if not torch.is_grad_enabled():
+            raise FilterDivergenceError("the predicted covariance P", [1], 8, False, step=5)
+        return forward(self, *a, **k)
+
+    return failing
+
+
+class HeldOutDiverges(Callback):
+    """For a fit in another process (``--trainer.callbacks+=helpers.HeldOutDiverges``):
+    on rank ``rank`` only, every held-out pass of the filter raises
+    FilterDivergenceError (:func:`_failing_held_out`)."""
+
+    def __init__(self, rank: int = 0) -> None:
+        self.rank = rank
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if trainer.global_rank == self.rank:
+            ExtendedKalmanFilter.forward = _failing_held_out()

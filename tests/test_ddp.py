@@ -34,16 +34,22 @@ def small_config(tmp_path: Path) -> Path:
     return path
 
 
-def fit(
-    config: Path, out: Path, devices: int, diverge_on: int | None = None, report: bool = True
-) -> tuple[dict[str, float], str]:
+def run_fit(
+    config: Path,
+    out: Path,
+    devices: int,
+    diverge_on: int | None = None,
+    report: bool = True,
+    callback: str = "FirstTrialDiverges",
+) -> subprocess.CompletedProcess:
     """``python -m training fit`` in a subprocess (DDP launches its other rank by running
-    the same command again); returns the exported learned values and the log. With
-    ``diverge_on``, that rank's first line-search trial diverges
-    (``helpers.FirstTrialDiverges``); ``report`` false leaves the end-of-fit report off."""
+    the same command again). With ``diverge_on``, ``helpers.<callback>`` makes that
+    rank's filter diverge (``FirstTrialDiverges``: its first line-search trial;
+    ``HeldOutDiverges``: its held-out passes); ``report`` false leaves the end-of-fit
+    report off."""
     args = [sys.executable, "-m", "training", "fit", "--config", str(config)]
     if diverge_on is not None:
-        args += ["--trainer.callbacks+=helpers.FirstTrialDiverges"]
+        args += [f"--trainer.callbacks+=helpers.{callback}"]
         args += [f"--trainer.callbacks.rank={diverge_on}"]
     args += ["--trainer.default_root_dir", str(out), "--trainer.devices", str(devices)]
     args += ["--trainer.strategy", "ddp" if devices > 1 else "auto"]
@@ -54,9 +60,17 @@ def fit(
     args += ["--model.standard_errors", shown, "--model.plots", shown]
     tests = str(ROOT / "tests")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": tests}
-    proc = subprocess.run(
+    return subprocess.run(
         args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False
     )
+
+
+def fit(
+    config: Path, out: Path, devices: int, diverge_on: int | None = None, report: bool = True
+) -> tuple[dict[str, float], str]:
+    """:func:`run_fit`, which must succeed; returns the exported learned values and the
+    log."""
+    proc = run_fit(config, out, devices, diverge_on, report)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-3000:]
     ekf, _ = load_params(out / "learned.yaml")
@@ -151,3 +165,41 @@ def test_where_a_rank_diverged_every_rank_steps_back_or_every_rank_raises():
         loss = learner.ekf.process_noise.matrix().sum()
         with pytest.raises(RuntimeError, match="rank 0: .* a rank's filter diverged"):
             learner._loss_of_all_ranks(loss, 5, None)
+
+
+def test_a_held_out_filter_that_diverges_on_one_rank_stops_every_rank_with_its_reason(tmp_path):
+    """Rank 1's held-out filter diverges at the first validation: both ranks stop with
+    an error that says so — rank 1 its own FilterDivergenceError, rank 0 one naming
+    rank 1 — rather than rank 0 failing in the metrics' all-reduce on a closed
+    connection (or waiting in it)."""
+    config = small_config(tmp_path)
+    proc = run_fit(config, tmp_path / "two", 2, 1, report=False, callback="HeldOutDiverges")
+    log = proc.stdout + proc.stderr
+    assert proc.returncode != 0
+    assert "MEMBER: 2/2" in log
+    assert "FilterDivergenceError" in log and "step 5" in log, log[-3000:]
+    assert "rank 0: the held-out filter diverged on rank(s) 1 of 2" in log, log[-3000:]
+    assert "onnection closed" not in log and "Connection reset" not in log, log[-3000:]
+
+
+def test_where_a_held_out_filter_diverged_every_rank_raises():
+    """The validation's all-reduce of the diverged ranks: none diverged, nothing raised;
+    this rank diverged, its own error; another did, an error naming that rank."""
+    own = FilterDivergenceError("the predicted covariance P", [1], 8, False, step=5)
+    for diverged, others, expected in ((None, 0.0, None), (own, 0.0, own), (None, 1.0, "1")):
+        learner = learner_of_rank(None, evaluations=1, others=0.0)
+
+        def reduce(flags, reduce_op, others=others):
+            assert reduce_op == "sum" and flags.shape == (2,)
+            return flags + flags.new_tensor([0.0, others])
+
+        learner._trainer.strategy = SimpleNamespace(reduce=reduce)
+        if expected is None:
+            learner._raise_where_a_rank_diverged(diverged)
+        elif expected is own:
+            with pytest.raises(FilterDivergenceError) as raised:
+                learner._raise_where_a_rank_diverged(diverged)
+            assert raised.value is own
+        else:
+            with pytest.raises(RuntimeError, match=r"rank 0: .*diverged on rank\(s\) 1 of 2"):
+                learner._raise_where_a_rank_diverged(diverged)

@@ -379,10 +379,19 @@ class EKFLearner(L.LightningModule):
         )
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        # Eager: a compiled step pays off over the fit's many training evaluations, not
-        # for one pass an epoch at another batch size without gradients (a new compile).
-        with temporarily(self.ekf, compile_step=False):
-            result = self(batch)
+        diverged = None
+        try:
+            # Eager: a compiled step pays off over the fit's many training evaluations,
+            # not for one pass an epoch at another batch size without gradients (a new
+            # compile).
+            with temporarily(self.ekf, compile_step=False):
+                result = self(batch)
+        except FilterDivergenceError as err:
+            if self.trainer.world_size == 1:
+                raise
+            diverged = err
+        if self.trainer.world_size > 1:
+            self._raise_where_a_rank_diverged(diverged)
         size = batch["controls"].shape[0]
         self.log(
             "val_nll",
@@ -399,6 +408,26 @@ class EKFLearner(L.LightningModule):
                 prog_bar=True,
                 batch_size=size,
                 sync_dist=True,
+            )
+
+    def _raise_where_a_rank_diverged(self, diverged: FilterDivergenceError | None) -> None:
+        """Several processes (DDP): the held-out filter of some rank diverged
+        (``diverged``: this rank's error). The metrics' all-reduces that follow would
+        leave the other ranks waiting for it, so every rank learns of it first (one
+        all-reduce of the count of diverged ranks) and every rank raises: the diverged
+        ones their own error (it names the step, sensor and sequences), the others one
+        that says which ranks' filters diverged."""
+        flags = torch.zeros(self.trainer.world_size, dtype=torch.float64, device=self.device)
+        flags[self.global_rank] = float(diverged is not None)
+        flags = self.trainer.strategy.reduce(flags, reduce_op="sum")
+        ranks = [r for r, flag in enumerate(flags.tolist()) if flag > 0]
+        if diverged is not None:
+            raise diverged
+        if ranks:
+            raise RuntimeError(
+                f"rank {self.global_rank}: the held-out filter diverged on rank(s) "
+                f"{', '.join(map(str, ranks))} of {self.trainer.world_size} (their own error "
+                "names the step, sensor and sequences); validation stops on every rank"
             )
 
     def on_train_epoch_start(self) -> None:
