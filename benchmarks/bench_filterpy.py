@@ -67,16 +67,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from bench_filter import machine_info, rss_mib
+from camera_data import scenario_data
 from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
 
 from torchekf.filter import ExtendedKalmanFilter
 from torchekf.io import run_on_data
-from torchekf.sim import simulate_from_spec
 
 HERE = Path(__file__).resolve().parent
-CONFIG = HERE.parent / "configs" / "diffdrive_camera.yaml"
 RESULTS = HERE / "RESULTS_filterpy.md"
 
 BATCHES = (1, 64, 1024, 4096, 16384)
@@ -294,16 +292,6 @@ def filterpy_batch(
         for i in range(count)
     ]
     return np.stack([m for m, _ in out]), np.stack([c for _, c in out])
-
-
-def scenario_data(batch: int, steps: int) -> tuple[dict[str, torch.Tensor], ExtendedKalmanFilter]:
-    """Simulate ``batch`` sequences of ``steps`` steps from the config's simulation spec
-    (float64); returns ``(data, true filter)``."""
-    torch.set_default_dtype(torch.float64)
-    sim = yaml.safe_load(CONFIG.read_text())["data"]["simulation"]
-    return simulate_from_spec(
-        {**sim, "num_steps": steps}, num_sequences=batch, base_dir=CONFIG.parent
-    )
 
 
 def check_agreement(batch: int, steps: int) -> dict[str, float]:
