@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 from bench_filter import machine_info
-from camera_data import scenario_data
+from camera_data import scenario_data, torchekf_run
 
 from torchekf.filter import ExtendedKalmanFilter
 from torchekf.io import run_on_data
@@ -73,16 +73,6 @@ def on(data: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.T
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def run_once(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
-    """One run: forward without gradients, or forward+backward (log-likelihood summed)."""
-    if mode.split(",")[0] == "forward":
-        with torch.no_grad():
-            run_on_data(ekf, data, return_innovations=False)
-    else:
-        ekf.zero_grad()
-        run_on_data(ekf, data, return_innovations=False).log_likelihood.sum().backward()
 
 
 def outputs_and_gradients(ekf: ExtendedKalmanFilter, data: dict) -> list[torch.Tensor]:
@@ -141,7 +131,7 @@ def measure(mode: str, batch: int, steps: int, device: torch.device) -> dict:
     data = on(data, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    seconds, warm_up, rounds = best_time(lambda: run_once(ekf, data, mode), device)
+    seconds, warm_up, rounds = best_time(lambda: torchekf_run(ekf, data, mode), device)
     peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
     return {
         "mode": mode,

@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from bench_filter import machine_info, rss_mib
-from camera_data import scenario_data
+from camera_data import scenario_data, torchekf_run
 from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
 
 from torchekf.filter import ExtendedKalmanFilter
@@ -368,17 +368,6 @@ def alternating_best_times(
         per_round.append((times[0], times[1]))
     best = tuple(min(times) for times in zip(*per_round))
     return best, warm_ups[0], per_round
-
-
-def torchekf_run(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
-    """One run of ``mode``'s kind: forward without gradients, or forward+backward
-    (log-likelihood summed, ``backward``)."""
-    if mode.split(",")[0] == "forward":
-        with torch.no_grad():
-            run_on_data(ekf, data, return_innovations=False)
-    else:
-        ekf.zero_grad()
-        run_on_data(ekf, data, return_innovations=False).log_likelihood.sum().backward()
 
 
 def measure(mode: str, batch: int, steps: int, filterpy_count: int, min_rounds: int) -> dict:

@@ -1,5 +1,6 @@
 """The benchmarks' camera scenario: ``configs/diffdrive_camera.yaml``'s simulation (its
-*true* filter: differential drive + pinhole-depth camera, 60 known landmarks), float64."""
+*true* filter: differential drive + pinhole-depth camera, 60 known landmarks), float64,
+and one timed run of the filter on it."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 import yaml
 
 from torchekf.filter import ExtendedKalmanFilter
+from torchekf.io import run_on_data
 from torchekf.sim import simulate_from_spec
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "diffdrive_camera.yaml"
@@ -22,3 +24,14 @@ def scenario_data(batch: int, steps: int) -> tuple[dict[str, torch.Tensor], Exte
     return simulate_from_spec(
         {**sim, "num_steps": steps}, num_sequences=batch, base_dir=CONFIG.parent
     )
+
+
+def torchekf_run(ekf: ExtendedKalmanFilter, data: dict[str, torch.Tensor], mode: str) -> None:
+    """One run of ``mode``'s kind ("forward…" or "forward+backward…"): forward without
+    gradients, or forward+backward (log-likelihood summed, ``backward``)."""
+    if mode.split(",")[0] == "forward":
+        with torch.no_grad():
+            run_on_data(ekf, data, return_innovations=False)
+    else:
+        ekf.zero_grad()
+        run_on_data(ekf, data, return_innovations=False).log_likelihood.sum().backward()
