@@ -156,6 +156,14 @@ def test_compiled_step_equals_the_eager_step_in_values_and_gradients(
     assert any(bool(g.abs().max() > 0) for g in grads[1])
 
 
+@pytest.fixture
+def capture_only(monkeypatch):
+    """Tests of the capture itself (graph counts, compile limits, recompilations) compile
+    the step on the aot_eager backend: dynamo and AOTAutograd as with inductor, without
+    its code generation (inductor's kernels' values are checked above, to 1e-12)."""
+    monkeypatch.setattr(filter_module, "COMPILE_BACKEND", "aot_eager")
+
+
 def test_hessian_of_a_compiled_filter_runs_it_eager():
     """The standard errors' Hessian back-propagates twice, which a compiled step cannot:
     :func:`torchekf.fisher.nll_hessian` runs such a filter eager (the same Hessian) and
@@ -206,7 +214,7 @@ def spy_on_eager_steps(ekf: ExtendedKalmanFilter) -> list[torch.Size]:
     return calls
 
 
-def test_without_gradients_every_step_runs_compiled_in_one_graph():
+def test_without_gradients_every_step_runs_compiled_in_one_graph(capture_only):
     """Without gradients the first step runs the compiled step too (no requires-grad
     difference to split on), also from an expanded, non-contiguous initial covariance,
     in the one graph of the later steps; with gradients it runs eager (its belief needs
@@ -247,7 +255,7 @@ class RecordedLog(logging.Handler):
         self.messages.append(record.getMessage())
 
 
-def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch):
+def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatch, capture_only):
     """With ``COMPILE_LIMIT`` compilations of the step in the process, a run that needs
     another warns (naming the limit) and runs uncompiled with the eager values, instead
     of dynamo's silent fallback with a log line; a shape compiled before still runs
@@ -282,7 +290,7 @@ def test_past_the_compile_limit_a_new_shape_warns_and_runs_uncompiled(monkeypatc
 
 
 @torch._dynamo.config.patch(recompile_limit=1)
-def test_the_filter_compiles_its_step_past_dynamos_own_limit():
+def test_the_filter_compiles_its_step_past_dynamos_own_limit(capture_only):
     """The step's compilations are bounded by ``COMPILE_LIMIT``, not by dynamo's
     ``recompile_limit`` (8 by default; 1 here): a second batch size compiles a second
     graph, without a warning and without an uncompiled step."""
@@ -299,7 +307,7 @@ def test_the_filter_compiles_its_step_past_dynamos_own_limit():
     assert torch._dynamo.config.recompile_limit == 1  # dynamo's own setting is left alone
 
 
-def test_each_batch_size_compiles_its_own_static_step(monkeypatch):
+def test_each_batch_size_compiles_its_own_static_step(monkeypatch, capture_only):
     """Static shapes, as ``dynamic=False`` would give, from the filter's compile settings
     (entered once per run, not patched around every call): every batch size compiles
     its own graphs. With dynamo's default the batch size would turn dynamic at its first
@@ -324,7 +332,7 @@ def test_each_batch_size_compiles_its_own_static_step(monkeypatch):
 
 
 @torch._dynamo.config.patch(recompile_limit=1)
-def test_a_checkpointed_compiled_unroll_compiles_its_recomputation_too():
+def test_a_checkpointed_compiled_unroll_compiles_its_recomputation_too(capture_only):
     """``checkpoint_every`` with ``compile_step``: the chunks' forward passes (without
     recording) are one graph — the first chunk's carry needs no gradient, a later
     one's is an output of the chunk before; detached they are alike — and their
@@ -348,6 +356,14 @@ def test_a_checkpointed_compiled_unroll_compiles_its_recomputation_too():
     for plain, checkpointed in zip(eager, (p.grad for p in ekf.parameters())):
         scale = max(1.0, float(plain.abs().max()))
         assert float((plain - checkpointed).abs().max()) <= 1e-12 * scale
+
+
+def test_an_unknown_compile_backend_is_an_error_naming_it(monkeypatch):
+    monkeypatch.setattr(filter_module, "COMPILE_BACKEND", "tvm")
+    ekf = camera_filter()
+    ekf.compile_step = True
+    with pytest.raises(ValueError, match=r"COMPILE_BACKEND must be one of .*got 'tvm'"):
+        run_camera(ekf, camera_data(ekf, 2, 3))
 
 
 def compiled_configs() -> list[str]:

@@ -116,6 +116,15 @@ COMPILE_OPTIONS: dict[str, object] = {
     "cpp.simdlen": 1,
 }
 
+# The torch.compile backend of the compiled step, read when a filter first builds it.
+# "inductor" generates the fused kernel (C++ here, Triton on a GPU): the speed of
+# compile_step. "aot_eager" captures and traces the same graphs (dynamo, AOTAutograd) and
+# runs them with eager kernels, without code generation: to tell whether a difference
+# comes from inductor, and for tests of the capture itself (graph counts, compile limits,
+# recompilations), whose compilations take seconds instead of tens of seconds.
+COMPILE_BACKEND = "inductor"
+COMPILE_BACKENDS = ("inductor", "aot_eager")
+
 # A compiled run whose steps measure at most FIXED_ROWS[-1] blocks (over all its
 # sequences) pads every packed step to the first of these sizes that holds them, instead
 # of marking the row count N dynamic: such a step costs the call, not its rows, and a
@@ -1412,9 +1421,17 @@ class ExtendedKalmanFilter(nn.Module):
                 message=r"`torch\._prims_common\.check` is deprecated",
                 category=FutureWarning,
             )
+            if COMPILE_BACKEND not in COMPILE_BACKENDS:
+                raise ValueError(
+                    f"torchekf.filter.COMPILE_BACKEND must be one of {COMPILE_BACKENDS}, "
+                    f"got {COMPILE_BACKEND!r}"
+                )
+            inductor = COMPILE_BACKEND == "inductor"
             # Static shapes from compile_settings (entered once per run of steps), not
             # dynamic=False, which patches dynamo's config around every call.
-            self._compiled = torch.compile(self._step, options=COMPILE_OPTIONS)
+            self._compiled = torch.compile(
+                self._step, backend=COMPILE_BACKEND, options=COMPILE_OPTIONS if inductor else None
+            )
 
         over_limit = False
 
