@@ -226,17 +226,28 @@ def _failing_once(calls: list[None]):
     return failing_once
 
 
-class FirstTrialDiverges(Callback):
-    """For a fit in another process (``--trainer.callbacks+=helpers.FirstTrialDiverges``,
-    this directory on PYTHONPATH): on rank ``rank`` only, the fit's first line-search
-    trial raises FilterDivergenceError (:func:`first_trial_diverges`)."""
+class _DivergesOnRank(Callback):
+    """For a fit in another process (``--trainer.callbacks+=helpers.<subclass>``, this
+    directory on PYTHONPATH): on rank ``rank`` only, :meth:`ExtendedKalmanFilter.forward`
+    becomes the subclass's :meth:`failing_forward`."""
 
     def __init__(self, rank: int = 0) -> None:
         self.rank = rank
 
+    def failing_forward(self):
+        raise NotImplementedError
+
     def setup(self, trainer, pl_module, stage: str) -> None:
         if trainer.global_rank == self.rank:
-            ExtendedKalmanFilter.forward = _failing_once([])
+            ExtendedKalmanFilter.forward = self.failing_forward()
+
+
+class FirstTrialDiverges(_DivergesOnRank):
+    """The fit's first line-search trial raises FilterDivergenceError
+    (:func:`first_trial_diverges`)."""
+
+    def failing_forward(self):
+        return _failing_once([])
 
 
 def _failing_held_out():
@@ -254,14 +265,9 @@ def _failing_held_out():
     return failing
 
 
-class HeldOutDiverges(Callback):
-    """For a fit in another process (``--trainer.callbacks+=helpers.HeldOutDiverges``):
-    on rank ``rank`` only, every held-out pass of the filter raises
-    FilterDivergenceError (:func:`_failing_held_out`)."""
+class HeldOutDiverges(_DivergesOnRank):
+    """Every held-out pass of the filter raises FilterDivergenceError
+    (:func:`_failing_held_out`)."""
 
-    def __init__(self, rank: int = 0) -> None:
-        self.rank = rank
-
-    def setup(self, trainer, pl_module, stage: str) -> None:
-        if trainer.global_rank == self.rank:
-            ExtendedKalmanFilter.forward = _failing_held_out()
+    def failing_forward(self):
+        return _failing_held_out()

@@ -414,7 +414,7 @@ class EKFLearner(L.LightningModule):
         """Several processes (DDP): the held-out filter of some rank diverged
         (``diverged``: this rank's error). The metrics' all-reduces that follow would
         leave the other ranks waiting for it, so every rank learns of it first (one
-        all-reduce of the count of diverged ranks) and every rank raises: the diverged
+        all-reduce of the ranks' diverged flags) and every rank raises: the diverged
         ones their own error (it names the step, sensor and sequences), the others one
         that says which ranks' filters diverged."""
         flags = torch.zeros(self.trainer.world_size, dtype=torch.float64, device=self.device)
