@@ -6,8 +6,8 @@ T = 100 (the scenario of ``bench_filterpy.py``), simulated on the CPU and moved 
 device. First the agreement: B = 64 sequences, forward and backward (log-likelihood
 summed) on the CPU (eager) and on the device, eager and with the filter's
 ``compile_step``; the largest differences of the filtered means, covariances,
-log-likelihoods and parameter gradients, relative to each quantity's largest magnitude,
-must be ≤ 1e-10 or the script stops. Then one row per (mode, B): forward (no gradients)
+log-likelihoods and parameter gradients, divided by max(1, the quantity's largest
+magnitude), must be ≤ 1e-10 or the script stops. Then one row per (mode, B): forward (no gradients)
 or forward+backward, eager or compiled; after a warm-up run (which compiles, and whose
 time is reported), rounds of one run each (at least 3, more while they have taken less
 than 2 s, at most 10), each run between two device synchronisations; the row's time is
@@ -98,12 +98,12 @@ def agreement(device: torch.device, batch: int, steps: int) -> dict[str, float]:
     for label, compiled in (("eager", False), ("compiled", True)):
         ekf.compile_step = compiled
         values = outputs_and_gradients(ekf, on_device)
-        names = ["mean", "cov", "log_likelihood", "gradient"]
         diffs = [
             float((a - b).abs().max()) / max(1.0, float(a.abs().max())) for a, b in zip(cpu, values)
         ]
-        for i, name in enumerate(names):
-            out[f"{label} {name}"] = max(diffs[i:]) if name == "gradient" else diffs[i]
+        for name, diff in zip(("mean", "cov", "log_likelihood"), diffs):
+            out[f"{label} {name}"] = diff
+        out[f"{label} gradient"] = max(diffs[3:], default=0.0)
     return out
 
 
@@ -168,7 +168,7 @@ def report(
         f"torch {info['torch']}, Python {info['python']}.",
         "",
         f"Agreement with the CPU (B = {check_batch}, forward and backward; max |Δ| "
-        "relative to the largest magnitude): "
+        "divided by max(1, the largest magnitude)): "
         + ", ".join(f"{name} {value:.1e}" for name, value in check.items())
         + f" (tolerance {TOLERANCE:.0e}).",
         "",
